@@ -1,0 +1,203 @@
+"""The histogram math against independent computations of the same formulas."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import norm
+
+from torchrl_ahl import functional as F
+
+SETTINGS = settings(max_examples=150, deadline=None)
+
+
+def reference_hl_gauss(y: float, edges: np.ndarray, sigma: float) -> np.ndarray:
+    """REFERENCE.md section 2, in float64 with scipy's normal CDF; tail differences use the
+    survival function above the mean so the reference itself stays exact."""
+    cdf = norm.cdf(edges, loc=y, scale=sigma)
+    sf = norm.sf(edges, loc=y, scale=sigma)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    mass = np.where(mid > y, sf[:-1] - sf[1:], cdf[1:] - cdf[:-1])
+    return mass / mass.sum()
+
+
+@st.composite
+def supports_and_targets(draw, min_ratio=0.25, max_ratio=3.0, inside_sigmas=None):
+    v_min = draw(st.floats(-1e4, 1e4))
+    width = draw(st.floats(1e-2, 1e4))
+    num_bins = draw(st.integers(8, 128))
+    ratio = draw(st.floats(min_ratio, max_ratio))
+    edges = np.linspace(v_min, v_min + width, num_bins + 1)
+    sigma = ratio * width / num_bins
+    if inside_sigmas is None:
+        y = draw(st.floats(v_min - 3 * sigma, v_min + width + 3 * sigma))
+    else:
+        lo, hi = v_min + inside_sigmas * sigma, v_min + width - inside_sigmas * sigma
+        y = lo + (hi - lo) * draw(st.floats(0.0, 1.0))
+    return y, edges, sigma
+
+
+@SETTINGS
+@given(supports_and_targets())
+def test_hl_gauss_probs_are_a_distribution(case):
+    y, edges, sigma = case
+    p = F.hl_gauss_probs(torch.tensor(y), torch.tensor(edges, dtype=torch.float32), sigma)
+    assert p.shape == (len(edges) - 1,)
+    assert (p >= 0).all()
+    assert abs(p.sum().item() - 1.0) < 1e-5
+
+
+@SETTINGS
+@given(supports_and_targets())
+def test_hl_gauss_matches_float64_scipy_reference(case):
+    y, edges, sigma = case
+    expected = reference_hl_gauss(y, edges, sigma)
+    got64 = F.hl_gauss_probs(torch.tensor(y, dtype=torch.float64), torch.tensor(edges), sigma)
+    np.testing.assert_allclose(got64.numpy(), expected, atol=1e-10)
+    # float32: against the reference on the same (float32-rounded) inputs
+    y32, edges32 = np.float32(y), edges.astype(np.float32)
+    sigma32 = np.float32(sigma)
+    expected32 = reference_hl_gauss(float(y32), edges32.astype(np.float64), float(sigma32))
+    got32 = F.hl_gauss_probs(torch.tensor(y32), torch.from_numpy(edges32), torch.tensor(sigma32))
+    assert got32.dtype == torch.float32
+    np.testing.assert_allclose(got32.double().numpy(), expected32, atol=1e-6)
+
+
+def test_hl_gauss_hand_worked_example_with_math_erf():
+    # edges [-1, 0, 1], sigma 1, target 0.5: masses Phi(-0.5) - Phi(-1.5) and Phi(0.5) - Phi(-0.5)
+    def phi(x):
+        return 0.5 * (1 + math.erf(x / math.sqrt(2)))
+
+    m1, m2 = phi(-0.5) - phi(-1.5), phi(0.5) - phi(-0.5)
+    p = F.hl_gauss_probs(
+        torch.tensor(0.5, dtype=torch.float64),
+        torch.tensor([-1.0, 0.0, 1.0], dtype=torch.float64),
+        1.0,
+    )
+    assert p.tolist() == pytest.approx([m1 / (m1 + m2), m2 / (m1 + m2)], abs=1e-12)
+    # a target in the middle of a symmetric support splits evenly
+    p = F.hl_gauss_probs(torch.tensor(0.0), torch.tensor([-1.0, 0.0, 1.0]), 1.0)
+    assert p.tolist() == pytest.approx([0.5, 0.5], abs=1e-7)
+
+
+@SETTINGS
+@given(supports_and_targets(min_ratio=0.5, max_ratio=2.0, inside_sigmas=3.0))
+def test_decoded_value_inside_support_is_within_one_percent_of_a_bin(case):
+    """Bound from the formulas themselves: for sigma_ratio r the discretisation error of the
+    centres is at most (w / pi) exp(-2 pi^2 r^2) (Poisson summation; 0.0023 w at r = 0.5) and a
+    3-sigma truncation shifts the mean by sigma phi(3) / Phi(3) = 0.0044 r w (0.009 w at r = 2)."""
+    y, edges, sigma = case
+    width = (edges[-1] - edges[0]) / (len(edges) - 1)
+    edges_t = torch.tensor(edges)
+    target = torch.tensor(y, dtype=torch.float64)
+    probs = F.hl_gauss_probs(target, edges_t, sigma)
+    centres = F.bin_centres(edges_t)
+    err = F.projection_error(probs, centres, target)
+    assert abs(err.item()) < 0.01 * width
+    decoded = F.expected_value(probs.log(), centres)
+    assert abs(decoded.item() - y) < 0.01 * width
+
+
+def test_far_targets_are_finite_with_finite_gradients():
+    edges = torch.linspace(-1.0, 1.0, 52, requires_grad=True)
+    sigma = torch.tensor(0.75 * 2 / 51, requires_grad=True)
+    for y in (1e6, -1e6, 1e3, 1.5):
+        target = torch.tensor(y)
+        p = F.hl_gauss_probs(target, edges, sigma)
+        assert torch.isfinite(p).all() and abs(p.sum().item() - 1) < 1e-6
+        # all the mass is in the edge bin nearest the target: the exact formula's limit
+        edge_bin = p[-1] if y > 0 else p[0]
+        assert edge_bin > 0.999
+        err = F.projection_error(p, F.bin_centres(edges), target)
+        assert torch.isfinite(err)
+        grad_edges, grad_sigma = torch.autograd.grad(err.pow(2), (edges, sigma))
+        assert torch.isfinite(grad_edges).all() and torch.isfinite(grad_sigma)
+        # widening the support reduces |eps|: the gradient pushes the nearer edge outwards
+        nearer = grad_edges[-1] if y > 0 else -grad_edges[0]
+        assert nearer < 0
+
+
+def test_gradients_match_finite_differences():
+    edges = torch.linspace(-2.0, 3.0, 12, dtype=torch.float64, requires_grad=True)
+    sigma = torch.tensor(0.4, dtype=torch.float64, requires_grad=True)
+    targets = torch.tensor([-2.5, -1.0, 0.0, 0.4, 2.9, 3.5], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda e, s: F.hl_gauss_probs(targets, e, s), (edges, sigma))
+    # a target exactly on an edge (common: terminal transitions with zero reward)
+    on_edge = torch.tensor([0.0], dtype=torch.float64)
+    sym = torch.linspace(-1.0, 1.0, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda e, s: F.hl_gauss_probs(on_edge, e, s), (sym, sigma))
+
+
+def test_batched_shapes_dtype_and_broadcasting():
+    targets = torch.randn(4, 3, dtype=torch.float64)
+    edges = torch.linspace(-3, 3, 11, dtype=torch.float64)
+    p = F.hl_gauss_probs(targets, edges, 0.45)
+    assert p.shape == (4, 3, 10) and p.dtype == torch.float64
+    # a per-target sigma and per-row edges broadcast like the scalar case
+    p_sigma = F.hl_gauss_probs(targets, edges, torch.full((4, 3), 0.45, dtype=torch.float64))
+    torch.testing.assert_close(p_sigma, p)
+    p_rows = F.hl_gauss_probs(targets, edges.expand(4, 3, 11), 0.45)
+    torch.testing.assert_close(p_rows, p)
+    half = F.hl_gauss_probs(targets.half(), edges.half(), 0.45)
+    assert half.dtype == torch.float16 and torch.isfinite(half).all()
+    # each element is encoded independently of the others in the batch
+    torch.testing.assert_close(p[2, 1], F.hl_gauss_probs(targets[2, 1], edges, 0.45))
+
+
+def test_truncated_mass_matches_scipy():
+    edges = torch.linspace(-1, 1, 21, dtype=torch.float64)
+    for y in (-5.0, -1.02, 0.0, 0.99, 1.0, 3.0):
+        expected = norm.cdf(-1, loc=y, scale=0.1) + norm.sf(1, loc=y, scale=0.1)
+        got = F.truncated_mass(torch.tensor(y, dtype=torch.float64), edges, 0.1)
+        assert got.item() == pytest.approx(expected, rel=1e-9, abs=1e-15)
+
+
+@SETTINGS
+@given(st.lists(st.floats(-50, 50), min_size=2, max_size=40, unique=True), st.floats(-60, 60))
+def test_two_hot_interpolates_exactly(centres, y):
+    centres = torch.tensor(sorted(centres), dtype=torch.float64)
+    if (centres.diff() < 1e-6).any():
+        return
+    target = torch.tensor(y, dtype=torch.float64)
+    p = F.two_hot_probs(target, centres)
+    assert (p >= 0).all() and p.sum().item() == pytest.approx(1.0, abs=1e-12)
+    assert (p > 0).sum() <= 2
+    clipped = min(max(y, centres[0].item()), centres[-1].item())
+    assert (p * centres).sum().item() == pytest.approx(clipped, abs=1e-9)
+    err = F.projection_error(p, centres, target)
+    assert err.item() == pytest.approx(clipped - y, abs=1e-9)
+
+
+def test_two_hot_hand_worked():
+    p = F.two_hot_probs(torch.tensor([2.0, 0.25, -4.0]), torch.tensor([0.0, 1.0, 3.0]))
+    torch.testing.assert_close(
+        p, torch.tensor([[0.0, 0.5, 0.5], [0.75, 0.25, 0.0], [1.0, 0.0, 0.0]])
+    )
+
+
+def test_expected_value_and_symlog():
+    logits = torch.tensor([[0.0, 0.0], [math.log(3.0), 0.0]])
+    centres = torch.tensor([-1.0, 1.0])
+    torch.testing.assert_close(F.expected_value(logits, centres), torch.tensor([0.0, -0.5]))
+    x = torch.tensor([-1e3, -1.0, 0.0, 0.5, 20.0], dtype=torch.float64)
+    torch.testing.assert_close(F.symexp(F.symlog(x)), x)
+    assert F.symlog(torch.tensor(math.e - 1)).item() == pytest.approx(1.0)
+
+
+def test_encoding_compiles_fullgraph():
+    compiled = torch.compile(F.hl_gauss_probs, fullgraph=True, dynamic=False)
+    targets = torch.tensor([-3.0, 0.1, 2.0, 1e6])
+    edges = torch.linspace(-2.0, 2.0, 17)
+    torch.testing.assert_close(
+        compiled(targets, edges, torch.tensor(0.2)),
+        F.hl_gauss_probs(targets, edges, torch.tensor(0.2)),
+    )
+    two_hot = torch.compile(F.two_hot_probs, fullgraph=True, dynamic=False)
+    torch.testing.assert_close(
+        two_hot(targets, F.bin_centres(edges)), F.two_hot_probs(targets, F.bin_centres(edges))
+    )

@@ -1,0 +1,255 @@
+"""Support strategies: behaviour, state, and argument checking."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchrl_ahl import (
+    AdaptiveSupport,
+    FixedSupport,
+    NormalisedRewardSupport,
+    RewardRangeSupport,
+    RunningStatsSupport,
+    TargetScaledSupport,
+)
+from torchrl_ahl import functional as F
+
+STRATEGIES = {
+    "fixed": lambda: FixedSupport(-10.0, 10.0, 51),
+    "adaptive": lambda: AdaptiveSupport(-1.0, 1.0, 51),
+    "adaptive_centred": lambda: AdaptiveSupport(-1.0, 3.0, 51, track_centre=True),
+    "adaptive_two_hot": lambda: AdaptiveSupport(-1.0, 1.0, 51, encoding="two_hot"),
+    "target_scaled": lambda: TargetScaledSupport(-10.0, 10.0, 51, eta=1.1),
+    "reward_range": lambda: RewardRangeSupport(-10.0, 10.0, 51, gamma=0.9),
+    "reward_norm": lambda: NormalisedRewardSupport(-10.0, 10.0, 51, gamma=0.9),
+    "running_stats": lambda: RunningStatsSupport(-10.0, 10.0, 51, k=3.0, momentum=0.1),
+}
+
+
+def _feed(support, n: int, seed: int = 0, scale: float = 50.0) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(n):
+        target = torch.randn(64, generator=gen) * scale + 5
+        reward = torch.randn(64, generator=gen) * 2
+        support.update(target, reward)
+
+
+def test_adaptive_support_expands_to_cover_then_settles():
+    """Targets from U[-500, 300], support started at [-1, 1]: covered within 1000 updates
+    (the interval grows by exp(lr) = 1% an update while targets lie far outside, so 690
+    updates reach 1000), then stable."""
+    support = AdaptiveSupport(-1.0, 1.0, num_bins=51, lr=0.01)
+    gen = torch.Generator().manual_seed(0)
+
+    def batch(n=256):
+        return torch.rand(n, generator=gen) * 800 - 500
+
+    for _ in range(1000):
+        support.update(batch())
+    fresh = batch(100_000)
+    covered = ((fresh >= support.v_min) & (fresh <= support.v_max)).float().mean()
+    assert covered >= 0.99
+    width = support.v_max - support.v_min
+    widths = []
+    for _ in range(1000):
+        support.update(batch())
+        widths.append((support.v_max - support.v_min).item())
+    assert max(abs(w - width.item()) for w in widths) / width.item() < 0.05
+
+
+def test_adaptive_support_does_not_grow_when_targets_are_covered():
+    support = AdaptiveSupport(-1000.0, 1000.0, num_bins=51)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(1000):
+        support.update(torch.rand(256, generator=gen) * 10 - 5)
+    assert support.half_width.item() <= 1000.0 * (1 + 1e-6)
+    assert support.num_updates.item() == 1000
+
+
+@pytest.mark.parametrize("encoding", ["hl_gauss", "two_hot"])
+@pytest.mark.parametrize(
+    "low,high", [(-500, 300), (-100, 100), (-1e6, 1e6), (299, 301), (-290, -280), (0, 0)]
+)
+def test_closed_form_gradient_matches_autograd(encoding, low, high):
+    support = AdaptiveSupport(-300.0, 300.0, 101, encoding=encoding, track_centre=True).double()
+    support.centre.fill_(7.0)
+    gen = torch.Generator().manual_seed(1)
+    target = torch.rand(200, generator=gen, dtype=torch.float64) * (high - low) + low
+    log_half_width = support.log_half_width.clone().requires_grad_(True)
+    (expected,) = torch.autograd.grad(support.support_loss(target, log_half_width), log_half_width)
+    got = support.support_loss_grad(target)
+    assert got.item() == pytest.approx(expected.item(), rel=1e-6, abs=1e-12)
+
+
+def test_adaptive_step_descends_the_projection_error():
+    support = AdaptiveSupport(-1.0, 1.0, 51, lr=0.01)
+    target = torch.linspace(-20, 20, 101)
+    before = support.support_loss(target)
+    support.update(target)
+    assert support.support_loss(target) < before
+    assert support.half_width > 1.0
+
+
+def test_track_centre_follows_target_mean():
+    support = AdaptiveSupport(-1.0, 1.0, 51, track_centre=True, centre_momentum=0.5)
+    support.update(torch.full((8,), 10.0))
+    assert support.centre.item() == pytest.approx(5.0)
+
+
+def test_target_scaled_support_hand_worked():
+    support = TargetScaledSupport(-10.0, 10.0, 11, eta=1.1)
+    support.update(torch.tensor([-3.0, 20.0, 4.0]))
+    assert (support.v_min.item(), support.v_max.item()) == pytest.approx((-22.0, 22.0))
+
+
+def test_reward_range_support_hand_worked():
+    support = RewardRangeSupport(-10.0, 10.0, 11, gamma=0.9)
+    support.update(torch.zeros(3), torch.tensor([-2.0, 3.0, 0.5]))
+    assert (support.v_min.item(), support.v_max.item()) == pytest.approx((-20.0, 30.0))
+    # rewards of one sign (CartPole) still give an interval holding the values: [0, 1/(1-g)]
+    cartpole = RewardRangeSupport(-10.0, 10.0, 11, gamma=0.99)
+    cartpole.update(torch.zeros(3), torch.ones(3))
+    assert (cartpole.v_min.item(), cartpole.v_max.item()) == pytest.approx((0.0, 100.0))
+    with pytest.raises(ValueError, match="needs the rewards"):
+        cartpole.update(torch.zeros(3))
+
+
+def test_normalised_reward_support_hand_worked():
+    support = NormalisedRewardSupport(-1.0, 1.0, 11, gamma=0.9)
+    support.update(torch.zeros(3), torch.zeros(3))
+    assert support.v_max.item() == pytest.approx(1.0)  # nothing seen yet: initial interval
+    support.update(torch.zeros(3), torch.tensor([-3.0, 1.0, 2.0]))
+    assert (support.v_min.item(), support.v_max.item()) == pytest.approx((-30.0, 30.0))
+
+
+def test_running_stats_support_hand_worked():
+    support = RunningStatsSupport(-1.0, 1.0, 11, k=2.0, momentum=0.5)
+    first = torch.tensor([1.0, 3.0])  # mean 2, population std 1
+    support.update(first)
+    assert (support.v_min.item(), support.v_max.item()) == pytest.approx((0.0, 4.0))
+    support.update(torch.tensor([5.0, 7.0]))  # E[y] = 4, E[y^2] = (5 + 37) / 2 = 21
+    std = math.sqrt(21.0 - 16.0)
+    assert (support.v_min.item(), support.v_max.item()) == pytest.approx((4 - 2 * std, 4 + 2 * std))
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_state_dict_round_trip_is_exact(name):
+    support = STRATEGIES[name]()
+    _feed(support, 20)
+    state = support.state_dict()
+    restored = STRATEGIES[name]()
+    restored.load_state_dict(state)
+    for key, value in state.items():
+        assert torch.equal(restored.state_dict()[key], value), key
+    torch.testing.assert_close(restored.edges, support.edges, rtol=0, atol=0)
+    # and both continue identically
+    _feed(support, 5, seed=3)
+    _feed(restored, 5, seed=3)
+    torch.testing.assert_close(restored.edges, support.edges, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_targets_are_skipped_and_counted(name, bad):
+    support = STRATEGIES[name]()
+    _feed(support, 3)
+    before = {k: v.clone() for k, v in support.state_dict().items()}
+    target = torch.randn(64) * 100
+    target[7] = bad
+    support.update(target, torch.randn(64))
+    reward = torch.randn(64)
+    reward[3] = bad
+    support.update(torch.randn(64) * 100, reward)
+    after = support.state_dict()
+    assert after["num_skipped_updates"].item() == before["num_skipped_updates"].item() + 2
+    for key, value in before.items():
+        if key != "num_skipped_updates":
+            assert torch.equal(after[key], value), key
+    assert torch.isfinite(support.edges).all()
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_eval_mode_freezes_the_interval(name):
+    support = STRATEGIES[name]().eval()
+    edges = support.edges.clone()
+    _feed(support, 5)
+    torch.testing.assert_close(support.edges, edges, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_interface_encode_decode(name):
+    support = STRATEGIES[name]()
+    _feed(support, 10)
+    inside = support.v_min + (support.v_max - support.v_min) * torch.linspace(0.3, 0.7, 9)
+    probs = support.encode(inside)
+    assert probs.shape == (9, support.num_bins)
+    torch.testing.assert_close(probs.sum(-1), torch.ones(9))
+    decoded = support.decode(probs.log())
+    assert (decoded - inside).abs().max() < 0.01 * support.bin_width
+    assert support.projection_error(inside).abs().max() < 0.01 * support.bin_width
+    assert support.edges.shape == (support.num_bins + 1,)
+    torch.testing.assert_close(support.centres, F.bin_centres(support.edges))
+    diag = support.diagnostics(torch.cat([inside, support.v_max.reshape(1) * 10 + 100]))
+    assert diag["out_of_range"].tolist() == [0.0] * 9 + [1.0]
+    assert diag["truncated_mass"][-1] == pytest.approx(1.0)
+    # the public tensors carry no graph back to the support's state
+    assert not support.edges.requires_grad and not probs.requires_grad
+
+
+def test_decode_rejects_wrong_number_of_logits():
+    support = FixedSupport(-1.0, 1.0, 51)
+    with pytest.raises(ValueError, match=r"outputs 50 logits.*num_bins=51"):
+        support.decode(torch.zeros(3, 50))
+
+
+def test_symlog_support_decodes_large_values():
+    support = FixedSupport(-10.0, 10.0, 101, encoding="two_hot", symlog=True)
+    target = torch.tensor([-5000.0, -1.0, 0.0, 300.0])
+    decoded = support.decode(support.encode(target).clamp_min(1e-30).log())
+    torch.testing.assert_close(decoded, target, rtol=1e-4, atol=1e-4)
+
+
+BAD_ARGUMENTS = [
+    (FixedSupport, dict(v_min=1.0, v_max=1.0, num_bins=5), "v_min must be < v_max"),
+    (FixedSupport, dict(v_min=2.0, v_max=1.0, num_bins=5), "v_min must be < v_max"),
+    (FixedSupport, dict(v_min=-math.inf, v_max=1.0, num_bins=5), "v_min must be finite"),
+    (FixedSupport, dict(v_min=0.0, v_max=math.nan, num_bins=5), "v_max must be finite"),
+    (FixedSupport, dict(v_min=0.0, v_max=1.0, num_bins=1), "num_bins must be an integer >= 2"),
+    (FixedSupport, dict(v_min=0.0, v_max=1.0, num_bins=2.5), "num_bins must be an integer"),
+    (
+        FixedSupport,
+        dict(v_min=0.0, v_max=1.0, num_bins=5, sigma_ratio=0.0),
+        "sigma_ratio must be > 0",
+    ),
+    (
+        FixedSupport,
+        dict(v_min=0.0, v_max=1.0, num_bins=5, sigma_ratio=-1.0),
+        "sigma_ratio must be > 0",
+    ),
+    (
+        FixedSupport,
+        dict(v_min=0.0, v_max=1.0, num_bins=5, encoding="gauss"),
+        "encoding must be one of",
+    ),
+    (AdaptiveSupport, dict(v_min=1.0, v_max=-1.0), "v_min must be < v_max"),
+    (AdaptiveSupport, dict(num_bins=0), "num_bins must be an integer >= 2"),
+    (AdaptiveSupport, dict(lr=0.0), "lr must be > 0"),
+    (AdaptiveSupport, dict(max_grad=-1.0), "max_grad must be > 0"),
+    (AdaptiveSupport, dict(centre_momentum=0.0), r"centre_momentum must lie in \(0, 1\]"),
+    (AdaptiveSupport, dict(sigma_ratio=math.inf), "sigma_ratio must be finite"),
+    (TargetScaledSupport, dict(eta=0.0), "eta must be > 0"),
+    (RewardRangeSupport, dict(gamma=1.0), r"gamma must lie in \[0, 1\)"),
+    (NormalisedRewardSupport, dict(gamma=-0.1), r"gamma must lie in \[0, 1\)"),
+    (RunningStatsSupport, dict(k=-2.0), "k must be > 0"),
+    (RunningStatsSupport, dict(momentum=1.5), r"momentum must lie in \(0, 1\]"),
+    (RunningStatsSupport, dict(v_min=3.0, v_max=3.0), "v_min must be < v_max"),
+]
+
+
+@pytest.mark.parametrize("cls,kwargs,message", BAD_ARGUMENTS)
+def test_bad_arguments_raise_value_error_naming_them(cls, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        cls(**kwargs)

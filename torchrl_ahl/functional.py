@@ -1,0 +1,190 @@
+"""Histogram math for categorical value functions: pure functions on tensors.
+
+Everything here is stateless, batched over any leading dimensions, differentiable with respect
+to the support (``edges``, ``centres``, ``sigma``), free of host syncs and of Python branches on
+tensor values, so it runs under ``torch.compile(fullgraph=True)`` and on any device.
+
+Conventions (Imani & White 2018, "Improving Regression Performance with Distributional Losses";
+Farebrother et al. 2024, "Stop Regressing: Training Value Functions via Classification for
+Scalable Deep RL"):
+
+- ``edges`` ``l_0 < ... < l_m`` have shape ``(..., m + 1)``; ``centres``
+  ``c_i = (l_{i-1} + l_i) / 2`` have shape ``(..., m)``. Leading dimensions broadcast against the
+  target's.
+- a scalar target ``y`` of shape ``S`` is encoded to probabilities of shape ``S + (m,)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "bin_centres",
+    "gaussian_bin_mass",
+    "hl_gauss_probs",
+    "two_hot_probs",
+    "expected_value",
+    "projection_error",
+    "truncated_mass",
+    "symlog",
+    "symexp",
+]
+
+# A target further than this many sigmas outside the support is encoded as if it were exactly
+# this far out. There the edge bin already holds all but exp(-10 / sigma_ratio) of the mass (the
+# exact formula's limit is all of it), and the tail masses are still far from float32 underflow.
+_FAR_SIGMAS = 10.0
+_SQRT2 = math.sqrt(2.0)
+# Standardised edges are clipped to +-_Z_MAX: erfc(9) = 4e-37 and exp(-81) = 7e-36 are still
+# normal float32 numbers, so no bin mass is lost that matters next to the nearest edge bin (at
+# most 10 sigmas = 7.1 away), and the CPU never takes the slow subnormal path (about 15 times
+# slower for erfc and exp).
+_Z_MAX = 9.0
+
+
+def bin_centres(edges: Tensor) -> Tensor:
+    """Centres ``(l_{i-1} + l_i) / 2`` of the bins delimited by ``edges`` (``(..., m + 1)``)."""
+    return 0.5 * (edges[..., 1:] + edges[..., :-1])
+
+
+def _compute_dtype(*tensors: Tensor) -> torch.dtype:
+    dtype = tensors[0].dtype
+    for t in tensors[1:]:
+        dtype = torch.promote_types(dtype, t.dtype)
+    # half precision has too little range for the Gaussian tails
+    return torch.promote_types(dtype, torch.float32)
+
+
+def _as_last_dim(x: Tensor | float, like: Tensor) -> Tensor:
+    x = torch.as_tensor(x, dtype=like.dtype, device=like.device)
+    return x.unsqueeze(-1) if x.ndim > 0 else x
+
+
+def hl_gauss_probs(target: Tensor, edges: Tensor, sigma: Tensor | float) -> Tensor:
+    """HL-Gauss target probabilities of ``target`` on the bins delimited by ``edges``.
+
+    ``p_i = [Phi((l_i - y) / sigma) - Phi((l_{i-1} - y) / sigma)] / Z`` with
+    ``Z = Phi((l_m - y) / sigma) - Phi((l_0 - y) / sigma)``: the mass of ``N(y, sigma^2)`` in each
+    bin, renormalised over the support (Imani & White 2018, eq. 4; Farebrother et al. 2024,
+    section 3.1).
+
+    Each bin's mass is the difference of two Gaussian tails taken on the bin's own side of the
+    mean (``erfc`` of the standardised edges, never ``1 - erf``), so masses keep their relative
+    precision far into the tails and the result sums to one. A target more than 10 sigmas
+    outside the support is encoded as if it were 10 sigmas out, where ``Z`` is still
+    representable: the result is finite for every finite target, and the projection error
+    (computed against the true target) keeps a gradient that points towards the target.
+
+    Args:
+        target: scalar targets, any shape ``S``.
+        edges: bin edges, shape ``(..., m + 1)``, increasing, broadcastable against ``S``.
+        sigma: Gaussian standard deviation, a float or a tensor broadcastable to ``S``.
+
+    Returns:
+        probabilities of shape ``broadcast(S, edges.shape[:-1]) + (m,)``, in the promoted dtype
+        of ``target`` and ``edges`` (at least float32 internally).
+    """
+    out_dtype = torch.promote_types(target.dtype, edges.dtype)
+    dtype = _compute_dtype(target, edges)
+    y = target.to(dtype).unsqueeze(-1)
+    edges = edges.to(dtype)
+    sigma = _as_last_dim(sigma, edges)
+    far = _FAR_SIGMAS * sigma
+    y = torch.minimum(torch.maximum(y, edges[..., :1] - far), edges[..., -1:] + far)
+    mass = gaussian_bin_mass((edges - y) / (_SQRT2 * sigma))
+    return (mass / mass.sum(-1, keepdim=True)).to(out_dtype)
+
+
+def gaussian_bin_mass(z: Tensor) -> Tensor:
+    """Twice the Gaussian mass in each bin, from edges ``z = (l - y) / (sqrt(2) sigma)``.
+
+    ``z`` has shape ``(..., m + 1)``; the result ``(..., m)``. Each bin's mass is the difference
+    of two Gaussian tails taken on the bin's own side of the mean (``erfc`` of ``|z|``, never
+    ``1 - erf``), so it keeps its relative precision far into the tails. Edges further than 9
+    from the mean (where the tail is below 4e-37) are clipped to 9.
+    """
+    z = z.clamp(-_Z_MAX, _Z_MAX)
+    positive = z >= 0
+    # erfc(|z|), written so that its derivative is right at z == 0 too (a target on an edge)
+    tail = torch.erfc(torch.where(positive, z, -z))
+    two = torch.full_like(tail, 2.0)
+    above = torch.where(positive, tail, two - tail)  # 2 * P(N > z)
+    below = torch.where(positive, two - tail, tail)  # 2 * P(N < z)
+    bin_above_mean = (z[..., :-1] + z[..., 1:]) > 0
+    return torch.where(
+        bin_above_mean, above[..., :-1] - above[..., 1:], below[..., 1:] - below[..., :-1]
+    )
+
+
+def two_hot_probs(target: Tensor, centres: Tensor) -> Tensor:
+    """Two-hot encoding: all mass on the two centres around ``target``, linearly interpolated.
+
+    For ``c_k <= y <= c_{k+1}``: ``p_k = (c_{k+1} - y) / (c_{k+1} - c_k)``, ``p_{k+1} = 1 - p_k``
+    (Schrittwieser et al. 2020, MuZero, appendix F; Hafner et al. 2023, DreamerV3). Targets
+    outside ``[c_1, c_m]`` are clipped to the nearest end. Centres may be unevenly spaced.
+
+    Args:
+        target: scalar targets, any shape ``S``.
+        centres: increasing bin centres, shape ``(..., m)``, broadcastable against ``S``.
+
+    Returns:
+        probabilities of shape ``broadcast(S, centres.shape[:-1]) + (m,)``.
+    """
+    y = target.unsqueeze(-1)
+    y = torch.minimum(torch.maximum(y, centres[..., :1]), centres[..., -1:])
+    # position of y inside each interval [c_i, c_{i+1}]: 0 at c_i, 1 at c_{i+1}
+    rise = (y - centres[..., :-1]) / (centres[..., 1:] - centres[..., :-1])
+    one = torch.ones_like(rise[..., :1])
+    # bin i's weight is a hat: rising on [c_{i-1}, c_i], falling on [c_i, c_{i+1}]
+    up = torch.cat([one, rise], dim=-1)
+    down = torch.cat([1.0 - rise, one], dim=-1)
+    return torch.minimum(up, down).clamp(0.0, 1.0)
+
+
+def expected_value(logits: Tensor, centres: Tensor) -> Tensor:
+    """Value a categorical critic represents: ``sum_i softmax(logits)_i * c_i``.
+
+    Args:
+        logits: shape ``(..., m)``.
+        centres: shape ``(..., m)``, broadcastable against ``logits``.
+    """
+    return (torch.softmax(logits, dim=-1) * centres).sum(-1)
+
+
+def projection_error(probs: Tensor, centres: Tensor, target: Tensor) -> Tensor:
+    """Projection error ``E_p[z] - y = sum_i p_i c_i - y`` of an encoded target.
+
+    How far the value that the histogram ``probs`` represents is from the target it encodes
+    (AHL-Gaussian paper, section 3: the TD error of the decoded critic is bounded by the
+    cross-entropy plus ``E[eps^2]``).
+    """
+    return (probs * centres).sum(-1) - target
+
+
+def truncated_mass(target: Tensor, edges: Tensor, sigma: Tensor | float) -> Tensor:
+    """Mass ``1 - Z`` of ``N(target, sigma^2)`` that falls outside ``[l_0, l_m]``.
+
+    Computed as ``Phi((l_0 - y) / sigma) + Phi((y - l_m) / sigma)``, which is exact both inside
+    the support (two small tails) and far outside it (one tail close to 1).
+    """
+    out_dtype = torch.promote_types(target.dtype, edges.dtype)
+    dtype = _compute_dtype(target, edges)
+    y = target.to(dtype)
+    edges = edges.to(dtype)
+    sigma = torch.as_tensor(sigma, dtype=dtype, device=edges.device)
+    lower = torch.special.ndtr((edges[..., 0] - y) / sigma)
+    upper = torch.special.ndtr((y - edges[..., -1]) / sigma)
+    return (lower + upper).to(out_dtype)
+
+
+def symlog(x: Tensor) -> Tensor:
+    """``sign(x) * log(1 + |x|)`` (Hafner et al. 2023, DreamerV3)."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: Tensor) -> Tensor:
+    """Inverse of :func:`symlog`: ``sign(x) * (exp(|x|) - 1)``."""
+    return torch.sign(x) * torch.expm1(x.abs())
