@@ -5,9 +5,18 @@ Layers (each depends only on the ones above it):
 - :mod:`torchrl_ahl.functional`: the histogram math (HL-Gauss, two-hot, decoding, projection
   error, truncated mass), pure functions on tensors;
 - :mod:`torchrl_ahl.supports`: support strategies (fixed, adaptive, heuristics) behind one
-  interface.
+  interface;
+- :mod:`torchrl_ahl.modules`, :mod:`torchrl_ahl.estimators`, :mod:`torchrl_ahl.objectives`:
+  categorical critics, the support-interval value estimator, and the TorchRL losses.
 """
 
+from torchrl_ahl.estimators import (
+    SupportTargetMixin,
+    SupportTD0Estimator,
+    SupportTD1Estimator,
+    SupportTDLambdaEstimator,
+    attach_support,
+)
 from torchrl_ahl.functional import (
     bin_centres,
     expected_value,
@@ -17,6 +26,18 @@ from torchrl_ahl.functional import (
     symlog,
     truncated_mass,
     two_hot_probs,
+)
+from torchrl_ahl.modules import (
+    BinsView,
+    CategoricalQValueActor,
+    CategoricalQValueCritic,
+    SupportDecoder,
+)
+from torchrl_ahl.objectives import (
+    DIAGNOSTIC_KEYS,
+    AHLGaussianDQNLoss,
+    AHLGaussianSACLoss,
+    AHLGaussianTD3Loss,
 )
 from torchrl_ahl.supports import (
     AdaptiveSupport,
@@ -32,6 +53,19 @@ from torchrl_ahl.supports import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "DIAGNOSTIC_KEYS",
+    "AHLGaussianDQNLoss",
+    "AHLGaussianSACLoss",
+    "AHLGaussianTD3Loss",
+    "BinsView",
+    "CategoricalQValueActor",
+    "CategoricalQValueCritic",
+    "SupportDecoder",
+    "SupportTargetMixin",
+    "SupportTD0Estimator",
+    "SupportTD1Estimator",
+    "SupportTDLambdaEstimator",
+    "attach_support",
     "AdaptiveSupport",
     "FixedSupport",
     "IntervalSupport",

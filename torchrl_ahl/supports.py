@@ -224,15 +224,21 @@ class Support(nn.Module):
         y = self._to_space(target)
         return (y < self.v_min) | (y > self.v_max)
 
-    def diagnostics(self, target: Tensor) -> dict[str, Tensor]:
-        """Detached per-target diagnostics: ``v_min``, ``v_max`` (scalars), and the
-        ``projection_error`` (absolute), ``truncated_mass`` and ``out_of_range`` of each target."""
+    def diagnostics(self, target: Tensor, probs: Tensor | None = None) -> dict[str, Tensor]:
+        """Detached per-target diagnostics: ``v_min``, ``v_max`` (scalars), and the absolute
+        ``projection_error``, the ``truncated_mass`` and the ``out_of_range`` indicator of each
+        target. ``probs``, if given, must be ``encode(target)`` (it saves encoding twice)."""
         with torch.no_grad():
             target = target.detach()
+            if probs is None:
+                error = self.projection_error(target)
+            else:
+                represented = (probs.detach() * self.centres.to(probs.dtype)).sum(-1)
+                error = self._from_space(represented) - target
             return {
                 "v_min": self.v_min,
                 "v_max": self.v_max,
-                "projection_error": self.projection_error(target).abs(),
+                "projection_error": error.abs(),
                 "truncated_mass": self.truncated_mass(target),
                 "out_of_range": self.out_of_range(target).to(target.dtype),
             }
