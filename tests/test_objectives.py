@@ -1,0 +1,436 @@
+"""The losses against TorchRL's conventions, in the style of TorchRL's test/objectives."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torchrl.data import (
+    Bounded,
+    LazyTensorStorage,
+    OneHot,
+    TensorDictPrioritizedReplayBuffer,
+)
+from torchrl.modules import MLP, Actor, ProbabilisticActor, TanhNormal
+from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
+
+from torchrl_ahl import (
+    DIAGNOSTIC_KEYS,
+    AdaptiveSupport,
+    AHLGaussianDQNLoss,
+    AHLGaussianSACLoss,
+    AHLGaussianTD3Loss,
+    CategoricalQValueActor,
+    CategoricalQValueCritic,
+    FixedSupport,
+    RewardRangeSupport,
+    SupportDecoder,
+)
+
+B, OBS, ACT, N_ACTIONS, BINS = 16, 5, 3, 4, 21
+
+
+def _data(batch=B, discrete=False, reward_scale=1.0, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    if discrete:
+        action = OneHot(N_ACTIONS).rand((batch,))
+    else:
+        action = torch.rand(batch, ACT, generator=gen) * 2 - 1
+    return TensorDict(
+        {
+            "observation": torch.randn(batch, OBS, generator=gen),
+            "action": action,
+            "next": {
+                "observation": torch.randn(batch, OBS, generator=gen),
+                "reward": torch.randn(batch, 1, generator=gen) * reward_scale,
+                "done": torch.zeros(batch, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch, 1, dtype=torch.bool),
+            },
+        },
+        [batch],
+    )
+
+
+def _dqn(support, **kwargs):
+    torch.manual_seed(0)
+    spec = OneHot(N_ACTIONS)
+    net = MLP(in_features=OBS, out_features=N_ACTIONS * support.num_bins, num_cells=[16])
+    actor = CategoricalQValueActor(net, support, spec)
+    return AHLGaussianDQNLoss(actor, support=support, action_space=spec, **kwargs)
+
+
+def _critic(support, out_features=None, logits_key="state_action_value_logits"):
+    net = MLP(in_features=OBS + ACT, out_features=out_features or support.num_bins, num_cells=[16])
+    return CategoricalQValueCritic(net, support, logits_key=logits_key)
+
+
+def _sac(support, **kwargs):
+    torch.manual_seed(0)
+    spec = Bounded(-1.0, 1.0, (ACT,))
+    module = TensorDictModule(
+        torch.nn.Sequential(
+            MLP(in_features=OBS, out_features=2 * ACT, num_cells=[16]), NormalParamExtractor()
+        ),
+        in_keys=["observation"],
+        out_keys=["loc", "scale"],
+    )
+    actor = ProbabilisticActor(
+        module, in_keys=["loc", "scale"], distribution_class=TanhNormal, spec=spec
+    )
+    kwargs.setdefault("critic", _critic(support))
+    critic = kwargs.pop("critic")
+    return AHLGaussianSACLoss(actor, critic, support=support, action_spec=spec, **kwargs)
+
+
+def _td3(support, **kwargs):
+    torch.manual_seed(0)
+    spec = Bounded(-1.0, 1.0, (ACT,))
+    actor = Actor(MLP(in_features=OBS, out_features=ACT, num_cells=[16]), spec=spec)
+    kwargs.setdefault("critic", _critic(support))
+    critic = kwargs.pop("critic")
+    return AHLGaussianTD3Loss(actor, critic, support=support, action_spec=spec, **kwargs)
+
+
+LOSSES = {"dqn": _dqn, "sac": _sac, "td3": _td3}
+CRITIC_LOSS = {"dqn": "loss", "sac": "loss_qvalue", "td3": "loss_qvalue"}
+CRITIC_PARAMS = {
+    "dqn": "value_network_params",
+    "sac": "qvalue_network_params",
+    "td3": "qvalue_network_params",
+}
+
+
+def _call(loss, data, seed=0):
+    torch.manual_seed(seed)
+    return loss(data.clone())
+
+
+def _grads(params):
+    return [p.grad for p in params.values(True, True) if isinstance(p, torch.Tensor)]
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_output_has_losses_and_diagnostics(algo):
+    loss = LOSSES[algo](FixedSupport(-5.0, 5.0, BINS))
+    out = _call(loss, _data(discrete=algo == "dqn"))
+    for key in DIAGNOSTIC_KEYS:
+        assert key in out.keys(), key
+        assert out[key].shape == () and not out[key].requires_grad
+    assert out["v_min"].item() == -5.0 and out["v_max"].item() == 5.0
+    assert out[CRITIC_LOSS[algo]].requires_grad and torch.isfinite(out[CRITIC_LOSS[algo]])
+
+
+class RecordingSupport(FixedSupport):
+    """A fixed support that remembers the targets its loss handed it."""
+
+    def _update(self, target, reward, accept):
+        self.__dict__["seen"] = (target.clone(), None if reward is None else reward.clone())
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_diagnostics_match_the_support_on_the_targets(algo):
+    support = RecordingSupport(-1.0, 1.0, BINS)
+    loss = LOSSES[algo](support)
+    data = _data(discrete=algo == "dqn", reward_scale=3.0)
+    out = _call(loss, data)
+    target, reward = support.seen
+    torch.testing.assert_close(reward, data["next", "reward"])
+    assert target.shape == (B, 1)
+    if algo == "td3":
+        torch.testing.assert_close(out["target_value"], target.squeeze(-1))
+    diag = support.diagnostics(target)
+    torch.testing.assert_close(out["out_of_range_fraction"], diag["out_of_range"].mean())
+    torch.testing.assert_close(out["truncated_mass"], diag["truncated_mass"].mean())
+    torch.testing.assert_close(out["projection_error"], diag["projection_error"].mean())
+    assert 0 < out["out_of_range_fraction"] < 1  # rewards of scale 3 on [-1, 1]
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_set_keys_and_unknown_keys(algo):
+    support = FixedSupport(-5.0, 5.0, BINS)
+    if algo == "dqn":
+        loss = LOSSES[algo](support)
+        assert loss.tensor_keys.action_value_logits == "action_value_logits"
+    else:
+        loss = LOSSES[algo](support, critic=_critic(support, logits_key="my_logits"))
+        loss.set_keys(state_action_value_logits="my_logits")
+        assert loss.tensor_keys.state_action_value_logits == "my_logits"
+        out = _call(loss, _data())
+        assert torch.isfinite(out["loss_qvalue"])
+    with pytest.raises(ValueError, match="state_action_value|action_value"):
+        loss.set_keys(not_a_key="x")
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_tensordict_free_call_matches(algo):
+    loss = LOSSES[algo](FixedSupport(-5.0, 5.0, BINS))
+    data = _data(discrete=algo == "dqn")
+    expected = _call(loss, data)
+    kwargs = {}
+    for key in loss.in_keys:
+        name = "_".join(key) if isinstance(key, tuple) else key
+        kwargs[name] = data.get(key)
+    torch.manual_seed(0)
+    values = loss(**kwargs)
+    values = values if isinstance(values, tuple) else (values,)
+    out_keys = loss.out_keys
+    assert len(values) == len(out_keys)
+    for key, value in zip(out_keys, values):
+        torch.testing.assert_close(value, expected[key], msg=key)
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_reductions(algo):
+    support = FixedSupport(-5.0, 5.0, BINS)
+    data = _data(discrete=algo == "dqn")
+    key = CRITIC_LOSS[algo]
+    kwargs = {"scalar_output_mode": "exclude"} if algo == "sac" else {}
+    per_sample = _call(LOSSES[algo](support, reduction="none", **kwargs), data)
+    assert per_sample[key].shape == (B,)
+    assert per_sample["projection_error"].shape == (B,) and per_sample["v_max"].shape == (B,)
+    mean = _call(LOSSES[algo](support, reduction="mean"), data)
+    total = _call(LOSSES[algo](support, reduction="sum"), data)
+    torch.testing.assert_close(mean[key], per_sample[key].mean())
+    torch.testing.assert_close(total[key], per_sample[key].sum())
+
+
+def test_dqn_cross_entropy_is_against_the_encoded_target():
+    """The critic loss is -sum p(y) log softmax(logits), y the TD target, recomputed from the
+    networks directly. (For SAC and TD3 the targets are TorchRL's; the diagnostics test checks
+    they reach the support.)"""
+    support = FixedSupport(-2.0, 2.0, BINS)
+    loss = _dqn(support, reduction="none", delay_value=True)
+    data = _data(discrete=True)
+    out = _call(loss, data)
+    with torch.no_grad():
+        with loss.target_value_network_params.to_module(loss.value_network):
+            nxt = loss.value_network(data["next"].clone())
+        target = data["next", "reward"].squeeze(-1) + 0.99 * nxt["chosen_action_value"].squeeze(-1)
+        with loss.value_network_params.to_module(loss.value_network):
+            cur = loss.value_network(data.clone())
+        logits = (cur["action_value_logits"] * data["action"].unsqueeze(-1)).sum(-2)
+        expected = -(support.encode(target) * torch.log_softmax(logits, -1)).sum(-1)
+    torch.testing.assert_close(out["loss"], expected)
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_priorities_and_priority_weights(algo):
+    support = FixedSupport(-5.0, 5.0, BINS)
+    extra = {"scalar_output_mode": "exclude"} if algo == "sac" else {}
+    loss = LOSSES[algo](support, reduction="none", use_prioritized_weights=False, **extra)
+    weighted = LOSSES[algo](support)
+    rb = TensorDictPrioritizedReplayBuffer(
+        alpha=0.7,
+        beta=0.5,
+        storage=LazyTensorStorage(64),
+        batch_size=B,
+        priority_key="td_error",
+    )
+    rb.extend(_data(batch=64, discrete=algo == "dqn"))
+    sample = rb.sample()
+    assert "priority_weight" in sample.keys()
+    sample["priority_weight"] = torch.rand(B) + 0.5
+    torch.manual_seed(0)
+    out = weighted(sample)
+    assert sample["td_error"].shape[0] == B and (sample["td_error"] >= 0).all()
+    rb.update_tensordict_priority(sample)
+    per_sample = _call(loss, sample)[CRITIC_LOSS[algo]]
+    weight = sample["priority_weight"]
+    # TorchRL's importance-weighted mean: sum(w * l) / sum(w)
+    torch.testing.assert_close(out[CRITIC_LOSS[algo]], (per_sample * weight).sum() / weight.sum())
+
+
+def _params_with_grad(params):
+    return [p for p in params.values(True, True) if p.grad is not None and p.grad.abs().sum() > 0]
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_gradients_reach_only_the_right_parameters(algo):
+    support = AdaptiveSupport(-1.0, 1.0, BINS)
+    loss = LOSSES[algo](support)
+    out = _call(loss, _data(discrete=algo == "dqn", reward_scale=10.0))
+    critic = getattr(loss, CRITIC_PARAMS[algo])
+    target = getattr(loss, f"target_{CRITIC_PARAMS[algo]}")
+    out[CRITIC_LOSS[algo]].backward(retain_graph=True)
+    assert len(_params_with_grad(critic)) == len(list(critic.values(True, True)))
+    assert not _params_with_grad(target)
+    assert all(not b.requires_grad for b in support.buffers())
+    if algo == "dqn":
+        return
+    assert not _params_with_grad(loss.actor_network_params)
+    loss.zero_grad()
+    out["loss_actor"].backward()
+    assert _params_with_grad(loss.actor_network_params)
+    assert not _params_with_grad(critic) and not _params_with_grad(target)
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+@pytest.mark.parametrize("updater", ["soft", "hard"])
+def test_target_updaters_move_targets_only_when_stepped(algo, updater):
+    support = AdaptiveSupport(-1.0, 1.0, BINS)
+    loss = LOSSES[algo](support)
+    up = (
+        SoftUpdate(loss, tau=0.5)
+        if updater == "soft"
+        else HardUpdate(loss, value_network_update_interval=1)
+    )
+    critic = getattr(loss, CRITIC_PARAMS[algo])
+    target = getattr(loss, f"target_{CRITIC_PARAMS[algo]}")
+    before = target.clone()
+    optim = torch.optim.SGD(loss.parameters(), lr=0.1)
+    out = _call(loss, _data(discrete=algo == "dqn", reward_scale=10.0))
+    out[CRITIC_LOSS[algo]].backward()
+    optim.step()
+    assert (target == before).all()
+    assert not (critic.detach() == before).all()
+    support_state = copy.deepcopy(support.state_dict())
+    up.step()
+    assert not (target == before).all()
+    if updater == "hard":
+        assert (target == critic.detach()).all()
+    for k, v in support.state_dict().items():
+        assert torch.equal(v, support_state[k])
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_support_is_held_once(algo):
+    support = AdaptiveSupport(-1.0, 1.0, BINS)
+    loss = LOSSES[algo](support)
+    _call(loss, _data(discrete=algo == "dqn"))
+    assert loss.support is support
+    assert loss.value_estimator.support is support
+    critic = loss.value_network if algo == "dqn" else loss.qvalue_network
+    decoders = [m for m in critic.modules() if isinstance(m, SupportDecoder)]
+    assert decoders and all(d.support is support for d in decoders)
+    keys = [k for k in loss.state_dict() if "log_half_width" in k]
+    assert keys == ["support.log_half_width"]
+    assert all(
+        "support" not in ".".join(k)
+        for k in getattr(loss, f"target_{CRITIC_PARAMS[algo]}").keys(True, True)
+    )
+    assert not any(p is b for p in loss.parameters() for b in support.buffers())
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_adaptive_support_is_updated_once_per_forward_and_expands(algo):
+    support = AdaptiveSupport(-1.0, 1.0, BINS, lr=0.05)
+    loss = LOSSES[algo](support)
+    data = _data(discrete=algo == "dqn", reward_scale=100.0)
+    for i in range(5):
+        out = _call(loss, data, seed=i)
+    assert support.num_updates.item() == 5
+    assert support.v_max.item() > 1.2
+    assert out["v_max"].item() == pytest.approx(support.v_max.item())
+    loss.eval()
+    _call(loss, data)
+    assert support.num_updates.item() == 5
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_state_dict_round_trip(algo):
+    support = AdaptiveSupport(-1.0, 1.0, BINS, lr=0.05)
+    loss = LOSSES[algo](support)
+    optim = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    for i in range(3):
+        out = _call(loss, _data(discrete=algo == "dqn", reward_scale=50.0, seed=i))
+        out[CRITIC_LOSS[algo]].backward()
+        optim.step()
+        optim.zero_grad()
+    state = loss.state_dict()
+    fresh = LOSSES[algo](AdaptiveSupport(-1.0, 1.0, BINS, lr=0.05))
+    fresh.load_state_dict(state)
+    for key, value in fresh.state_dict().items():
+        assert torch.equal(value, state[key]), key
+    data = _data(discrete=algo == "dqn", seed=9)
+    a, b = _call(loss, data), _call(fresh, data)
+    torch.testing.assert_close(a[CRITIC_LOSS[algo]], b[CRITIC_LOSS[algo]], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_wrong_number_of_bins_names_both_sizes(algo):
+    support = FixedSupport(-1.0, 1.0, BINS)
+    if algo == "dqn":
+        net = MLP(in_features=OBS, out_features=N_ACTIONS * (BINS - 1), num_cells=[8])
+        actor = CategoricalQValueActor(net, support, OneHot(N_ACTIONS))
+        with pytest.raises(
+            ValueError, match=rf"{N_ACTIONS * (BINS - 1)} features.*{N_ACTIONS} \* {BINS}"
+        ):
+            loss = AHLGaussianDQNLoss(actor, action_space="one-hot")
+            _call(loss, _data(discrete=True))
+        return
+    loss = LOSSES[algo](support, critic=_critic(support, out_features=BINS + 4))
+    with pytest.raises(ValueError, match=rf"outputs {BINS + 4} logits.*num_bins={BINS}"):
+        _call(loss, _data())
+
+
+def test_mismatched_support_is_rejected():
+    critic_support, loss_support = FixedSupport(-1.0, 1.0, BINS), FixedSupport(-1.0, 1.0, BINS)
+    with pytest.raises(ValueError, match="different support"):
+        _sac(loss_support, critic=_critic(critic_support))
+    plain = TensorDictModule(
+        MLP(in_features=OBS + ACT, out_features=1, num_cells=[8]),
+        in_keys=["observation", "action"],
+        out_keys=["state_action_value"],
+    )
+    actor = Actor(
+        MLP(in_features=OBS, out_features=ACT, num_cells=[8]), spec=Bounded(-1.0, 1.0, (ACT,))
+    )
+    with pytest.raises(ValueError, match="needs a support"):
+        AHLGaussianTD3Loss(actor, plain, action_spec=Bounded(-1.0, 1.0, (ACT,)))
+
+
+@pytest.mark.parametrize(
+    "value_type", [ValueEstimators.TD0, ValueEstimators.TD1, ValueEstimators.TDLambda]
+)
+def test_every_value_estimator_feeds_the_support(value_type):
+    support = AdaptiveSupport(-1.0, 1.0, BINS)
+    loss = _dqn(support)
+    loss.make_value_estimator(value_type, gamma=0.9)
+    assert loss.value_estimator.support is support
+    _call(loss, _data(discrete=True).unsqueeze(0))  # TD(1) and TD(lambda) need a time dim
+    assert support.num_updates.item() == 1
+
+
+def test_n_step_targets_use_steps_to_next_obs():
+    """MultiStep writes the discounted n-step reward and steps_to_next_obs; the target must be
+    r + gamma^n V(s_{t+n}), checked against the formula."""
+    support = RewardRangeSupport(-1.0, 1.0, BINS, gamma=0.9)
+    loss = _dqn(support)
+    loss.make_value_estimator(gamma=0.9)
+    data = _data(discrete=True)
+    data["steps_to_next_obs"] = torch.full((B, 1), 3)
+    with torch.no_grad():
+        with loss.target_value_network_params.to_module(loss.value_network):
+            nxt = loss.value_network(data["next"].clone())["chosen_action_value"]
+    target = loss.value_estimator.value_estimate(
+        data.clone(), target_params=loss.target_value_network_params
+    )
+    torch.testing.assert_close(target, data["next", "reward"] + 0.9**3 * nxt)
+    # the rewards went to the support with the targets
+    r = data["next", "reward"]
+    assert support.reward_max.item() == pytest.approx(max(r.max().item(), 0.0))
+
+
+def test_double_dqn_uses_online_argmax_and_target_values():
+    support = FixedSupport(-3.0, 3.0, BINS)
+    loss = _dqn(support, double_dqn=True, reduction="none")
+    # make target and online networks differ
+    with torch.no_grad():
+        for p in loss.target_value_network_params.values(True, True):
+            p.add_(torch.randn_like(p) * 0.5)
+    data = _data(discrete=True)
+    out = _call(loss, data)
+    with torch.no_grad():
+        with loss.value_network_params.to_module(loss.value_network):
+            greedy = loss.value_network(data["next"].clone())["action"]
+        with loss.target_value_network_params.to_module(loss.value_network):
+            values = loss.value_network(data["next"].clone())["action_value"]
+        target = data["next", "reward"].squeeze(-1) + 0.99 * (values * greedy).sum(-1)
+        with loss.value_network_params.to_module(loss.value_network):
+            cur = loss.value_network(data.clone())
+        logits = (cur["action_value_logits"] * data["action"].unsqueeze(-1)).sum(-2)
+        expected = -(support.encode(target) * torch.log_softmax(logits, -1)).sum(-1)
+    torch.testing.assert_close(out["loss"], expected)
