@@ -178,7 +178,7 @@ def test_tensordict_free_call_matches(algo):
     values = values if isinstance(values, tuple) else (values,)
     out_keys = loss.out_keys
     assert len(values) == len(out_keys)
-    for key, value in zip(out_keys, values):
+    for key, value in zip(out_keys, values, strict=True):
         torch.testing.assert_close(value, expected[key], msg=key)
 
 
