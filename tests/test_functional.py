@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.stats import norm
 
@@ -38,6 +38,7 @@ def supports_and_targets(draw, min_ratio=0.25, max_ratio=3.0, inside_sigmas=None
         y = draw(st.floats(v_min - 3 * sigma, v_min + width + 3 * sigma))
     else:
         lo, hi = v_min + inside_sigmas * sigma, v_min + width - inside_sigmas * sigma
+        assume(hi > lo)  # the support must be wider than 2 * inside_sigmas sigmas
         y = lo + (hi - lo) * draw(st.floats(0.0, 1.0))
     return y, edges, sigma
 

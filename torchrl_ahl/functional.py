@@ -34,15 +34,16 @@ __all__ = [
 ]
 
 # A target further than this many sigmas outside the support is encoded as if it were exactly
-# this far out. There the edge bin already holds all but exp(-10 / sigma_ratio) of the mass (the
-# exact formula's limit is all of it), and the tail masses are still far from float32 underflow.
-_FAR_SIGMAS = 10.0
+# this far out. There the edge bin already holds all but about exp(-8 / sigma_ratio) of the mass
+# (the exact formula's limit is all of it: 2e-5 short at the default ratio 0.75).
+_FAR_SIGMAS = 8.0
 _SQRT2 = math.sqrt(2.0)
-# Standardised edges are clipped to +-_Z_MAX: erfc(9) = 4e-37 and exp(-81) = 7e-36 are still
-# normal float32 numbers, so no bin mass is lost that matters next to the nearest edge bin (at
-# most 10 sigmas = 7.1 away), and the CPU never takes the slow subnormal path (about 15 times
-# slower for erfc and exp).
-_Z_MAX = 9.0
+# Standardised edges z = (l - y) / (sqrt(2) sigma) are clipped to +-_Z_MAX = 6 (8.5 sigmas):
+# beyond it the tail mass erfc(6) / 2 = 1e-17 is below float64 rounding next to the edge bin
+# of a target at most 8 sigmas out (z = 5.66), and it keeps every intermediate (erfc, exp(-z^2),
+# products with log-probabilities) far from float32 subnormals, which the CPU handles about 15
+# times slower.
+_Z_MAX = 6.0
 
 
 def bin_centres(edges: Tensor) -> Tensor:
@@ -73,8 +74,8 @@ def hl_gauss_probs(target: Tensor, edges: Tensor, sigma: Tensor | float) -> Tens
 
     Each bin's mass is the difference of two Gaussian tails taken on the bin's own side of the
     mean (``erfc`` of the standardised edges, never ``1 - erf``), so masses keep their relative
-    precision far into the tails and the result sums to one. A target more than 10 sigmas
-    outside the support is encoded as if it were 10 sigmas out, where ``Z`` is still
+    precision far into the tails and the result sums to one. A target more than 8 sigmas
+    outside the support is encoded as if it were 8 sigmas out, where ``Z`` is still
     representable: the result is finite for every finite target, and the projection error
     (computed against the true target) keeps a gradient that points towards the target.
 
@@ -103,8 +104,8 @@ def gaussian_bin_mass(z: Tensor) -> Tensor:
 
     ``z`` has shape ``(..., m + 1)``; the result ``(..., m)``. Each bin's mass is the difference
     of two Gaussian tails taken on the bin's own side of the mean (``erfc`` of ``|z|``, never
-    ``1 - erf``), so it keeps its relative precision far into the tails. Edges further than 9
-    from the mean (where the tail is below 4e-37) are clipped to 9.
+    ``1 - erf``), so it keeps its relative precision far into the tails. Edges further than 6
+    from the mean (8.5 sigmas, where the tail is below 2e-17) are clipped to 6.
     """
     z = z.clamp(-_Z_MAX, _Z_MAX)
     positive = z >= 0

@@ -426,7 +426,7 @@ class AdaptiveSupport(Support):
         since ``dt / d log xi = -t``, ``d eps / d log xi = xi * (G - t * G')``. For HL-Gauss
         ``p_i = M_i / Z`` with ``dM_i / dt = -(2 k / sqrt(pi)) (g_i - g_{i-1})``,
         ``g_j = exp(-z_j^2)``, ``z_j = k (u_j - t)``, ``k = m / (2 sqrt(2) sigma_ratio)``; a target
-        clipped 10 sigmas outside has ``G' = 0``. The test suite checks this against autograd.
+        clipped 8 sigmas outside has ``G' = 0``. The test suite checks this against autograd.
         """
         m = self.num_bins
         t = (target - self.centre) / self.log_half_width.exp()

@@ -1,0 +1,270 @@
+"""Time a full update (loss, backward, optimizer step, target update) of MSE, fixed HL-Gauss and
+AHL-Gaussian, side by side in one run, and print the ratios.
+
+    .venv/bin/python benchmarks/update_speed.py [--repeats 7] [--steps 30] [--bins 101]
+
+SAC and TD3: HalfCheetah sizes (17 observations, 6 actions), 256x256 MLPs, batch 256.
+DQN: Nature CNN on 4x84x84 frames, 6 actions, batch 32. The methods are timed in interleaved
+rounds (each round times every method once, in a fresh random order), so that a slow spell of
+a shared machine hits every method alike; the ratios are of the per-method medians, and of the
+minima (the least disturbed rounds). Subnormal floats are flushed to zero, as in the recipes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torchrl.data import Bounded, OneHot
+from torchrl.modules import MLP, Actor, ConvNet, ProbabilisticActor, QValueActor, TanhNormal
+from torchrl.objectives import DQNLoss, HardUpdate, SACLoss, SoftUpdate, TD3Loss
+
+from torchrl_ahl import (
+    AdaptiveSupport,
+    AHLGaussianDQNLoss,
+    AHLGaussianSACLoss,
+    AHLGaussianTD3Loss,
+    CategoricalQValueActor,
+    CategoricalQValueCritic,
+    FixedSupport,
+)
+
+OBS, ACT = 17, 6
+
+
+def _continuous_batch(batch: int) -> TensorDict:
+    return TensorDict(
+        {
+            "observation": torch.randn(batch, OBS),
+            "action": torch.rand(batch, ACT) * 2 - 1,
+            "next": {
+                "observation": torch.randn(batch, OBS),
+                "reward": torch.randn(batch, 1),
+                "done": torch.zeros(batch, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch, 1, dtype=torch.bool),
+            },
+        },
+        [batch],
+    )
+
+
+def _support(method: str, bins: int):
+    if method == "hl_gauss":
+        return FixedSupport(-10.0, 10.0, bins)
+    return AdaptiveSupport(-1.0, 1.0, bins)
+
+
+def _critic(method: str, bins: int, support):
+    net = MLP(
+        in_features=OBS + ACT,
+        out_features=1 if method == "mse" else bins,
+        num_cells=[256, 256],
+        activation_class=torch.nn.ReLU,
+    )
+    if method == "mse":
+        return TensorDictModule(
+            net, in_keys=["observation", "action"], out_keys=["state_action_value"]
+        )
+    return CategoricalQValueCritic(net, support)
+
+
+def make_sac(method: str, bins: int):
+    spec = Bounded(-1.0, 1.0, (ACT,))
+    body = MLP(
+        in_features=OBS, out_features=2 * ACT, num_cells=[256, 256], activation_class=torch.nn.ReLU
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(
+            torch.nn.Sequential(body, NormalParamExtractor()),
+            in_keys=["observation"],
+            out_keys=["loc", "scale"],
+        ),
+        in_keys=["loc", "scale"],
+        distribution_class=TanhNormal,
+        spec=spec,
+    )
+    support = None if method == "mse" else _support(method, bins)
+    critic = _critic(method, bins, support)
+    if method == "mse":
+        loss = SACLoss(actor, critic, action_spec=spec, loss_function="l2")
+    else:
+        loss = AHLGaussianSACLoss(actor, critic, support=support, action_spec=spec)
+    loss.make_value_estimator(gamma=0.99)
+    updater = SoftUpdate(loss, tau=0.005)
+    optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
+
+    def step(batch):
+        out = loss(batch)
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        optim.step()
+        optim.zero_grad(set_to_none=True)
+        updater.step()
+
+    return step, lambda: _continuous_batch(256)
+
+
+def make_td3(method: str, bins: int):
+    spec = Bounded(-1.0, 1.0, (ACT,))
+    actor = Actor(
+        torch.nn.Sequential(
+            MLP(
+                in_features=OBS,
+                out_features=ACT,
+                num_cells=[256, 256],
+                activation_class=torch.nn.ReLU,
+            ),
+            torch.nn.Tanh(),
+        ),
+        spec=spec,
+    )
+    support = None if method == "mse" else _support(method, bins)
+    critic = _critic(method, bins, support)
+    if method == "mse":
+        loss = TD3Loss(actor, critic, action_spec=spec, loss_function="l2")
+    else:
+        loss = AHLGaussianTD3Loss(actor, critic, support=support, action_spec=spec)
+    loss.make_value_estimator(gamma=0.99)
+    updater = SoftUpdate(loss, tau=0.005)
+    optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
+
+    def step(batch):
+        out = loss(batch)
+        (out["loss_actor"] + out["loss_qvalue"]).backward()
+        optim.step()
+        optim.zero_grad(set_to_none=True)
+        updater.step()
+
+    return step, lambda: _continuous_batch(256)
+
+
+def nature_cnn(out_features: int) -> torch.nn.Module:
+    """Mnih et al. 2015's network: three convolutions and a 512-unit layer."""
+    return torch.nn.Sequential(
+        ConvNet(
+            in_features=4,
+            num_cells=[32, 64, 64],
+            kernel_sizes=[8, 4, 3],
+            strides=[4, 2, 1],
+            activation_class=torch.nn.ReLU,
+        ),
+        MLP(
+            in_features=3136,
+            out_features=out_features,
+            num_cells=[512],
+            activation_class=torch.nn.ReLU,
+        ),
+    )
+
+
+def make_dqn(method: str, bins: int):
+    actions = 6
+    spec = OneHot(actions)
+    if method == "mse":
+        loss = DQNLoss(
+            QValueActor(nature_cnn(actions), spec=spec, in_keys=["pixels"]),
+            action_space=spec,
+            loss_function="l2",
+            delay_value=True,
+        )
+    else:
+        support = _support(method, bins)
+        actor = CategoricalQValueActor(
+            nature_cnn(actions * bins), support, spec, in_keys=["pixels"]
+        )
+        loss = AHLGaussianDQNLoss(actor, support=support, action_space=spec)
+    loss.make_value_estimator(gamma=0.99)
+    updater = HardUpdate(loss, value_network_update_interval=1000)
+    optim = torch.optim.Adam(loss.parameters(), lr=1e-4)
+
+    def batch_fn():
+        return TensorDict(
+            {
+                "pixels": torch.rand(32, 4, 84, 84),
+                "action": spec.rand((32,)),
+                "next": {
+                    "pixels": torch.rand(32, 4, 84, 84),
+                    "reward": torch.randn(32, 1),
+                    "done": torch.zeros(32, 1, dtype=torch.bool),
+                    "terminated": torch.zeros(32, 1, dtype=torch.bool),
+                },
+            },
+            [32],
+        )
+
+    def step(batch):
+        out = loss(batch)
+        out["loss"].backward()
+        optim.step()
+        optim.zero_grad(set_to_none=True)
+        updater.step()
+
+    return step, batch_fn
+
+
+ALGOS = {"sac": make_sac, "td3": make_td3, "dqn": make_dqn}
+METHODS = ("mse", "hl_gauss", "ahl_gauss")
+
+
+def time_algo(name: str, bins: int, repeats: int, steps: int) -> dict[str, float]:
+    torch.manual_seed(0)
+    runners = {m: ALGOS[name](m, bins) for m in METHODS}
+    batches = {m: [fn() for _ in range(4)] for m, (_, fn) in runners.items()}
+    for m, (step, _) in runners.items():  # warm-up
+        for i in range(5):
+            step(batches[m][i % 4])
+    times = {m: [] for m in METHODS}
+    order = list(METHODS)
+    for _ in range(repeats):
+        random.shuffle(order)
+        for m in order:
+            step = runners[m][0]
+            start = time.perf_counter()
+            for i in range(steps):
+                step(batches[m][i % 4])
+            times[m].append((time.perf_counter() - start) / steps * 1e3)
+    return {m: (statistics.median(v), min(v)) for m, v in times.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
+    parser.add_argument("--bins", type=int, default=101, help="bins for SAC and TD3")
+    parser.add_argument("--dqn-bins", type=int, default=51)
+    parser.add_argument("--repeats", type=int, default=40, help="interleaved rounds")
+    parser.add_argument("--steps", type=int, default=5, help="updates per method per round")
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    random.seed(0)
+    torch.set_flush_denormal(True)
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+        f"{args.repeats} interleaved rounds x {args.steps} updates; ms per update"
+    )
+    print(
+        f"{'algo':5} {'bins':>4} {'stat':6} "
+        + " ".join(f"{m:>10}" for m in METHODS)
+        + f" {'ahl/hl_gauss':>13} {'ahl/mse':>8} {'hl_gauss/mse':>13}"
+    )
+    for name in args.algos:
+        bins = args.dqn_bins if name == "dqn" else args.bins
+        t = time_algo(name, bins, args.repeats, args.steps)
+        for i, stat in enumerate(("median", "min")):
+            v = {m: t[m][i] for m in METHODS}
+            print(
+                f"{name:5} {bins:>4} {stat:6} "
+                + " ".join(f"{v[m]:10.2f}" for m in METHODS)
+                + f" {v['ahl_gauss'] / v['hl_gauss']:13.3f} {v['ahl_gauss'] / v['mse']:8.3f}"
+                f" {v['hl_gauss'] / v['mse']:13.3f}",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()

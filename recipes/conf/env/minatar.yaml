@@ -1,0 +1,26 @@
+# MinAtar (Young & Tian 2019): Asterix, Breakout, Freeway, Seaquest, SpaceInvaders on a
+# 10x10xC grid, the CPU-scale stand-in for Atari. env.name=<Game>. Paper preset: the MinAtar
+# paper's DQN (5M frames, 100k buffer, target every 1000 updates, epsilon 1 -> 0.1 over 100k).
+kind: minatar
+name: Breakout
+reward_scale: 1.0
+max_episode_steps: 10000
+budget:
+  cpu:
+    total_frames: 250000
+    init_random_frames: 5000
+    buffer_size: 100000
+    eps_decay_frames: 50000
+    target_update_every: 250
+    log_every: 5000
+    eval_every: 25000
+    checkpoint_every: 25000
+  paper:
+    total_frames: 5000000
+    init_random_frames: 5000
+    buffer_size: 100000
+    eps_decay_frames: 100000
+    target_update_every: 1000
+    log_every: 10000
+    eval_every: 100000
+    checkpoint_every: 250000
