@@ -86,8 +86,8 @@ LOSSES = {
     ),
 }
 LOSSES["td3"] = LOSSES["sac"]
-ENV_KINDS = {"dqn": ("gym", "atari", "minatar"), "sac": ("gym", "dmc")}
-ENV_KINDS["td3"] = ENV_KINDS["sac"]
+ACTIONS = {"dqn": "discrete", "sac": "continuous", "td3": "continuous"}
+ENVS = {"discrete": "cartpole, minatar, atari", "continuous": "pendulum, mujoco, dmc"}
 PRESETS = ("cpu", "paper")
 
 
@@ -99,11 +99,11 @@ def check_config(cfg: DictConfig, algo: str) -> None:
             f"loss={loss} is not available in the {algo} recipe; valid choices: "
             f"{', '.join(LOSSES[algo])}"
         )
-    kind = cfg.env.kind
-    if kind not in ENV_KINDS[algo]:
+    actions = cfg.env.actions
+    if actions != ACTIONS[algo]:
         raise ValueError(
-            f"env={cfg.env.name} (kind {kind}) cannot be used by the {algo} recipe; valid "
-            f"kinds: {', '.join(ENV_KINDS[algo])}"
+            f"env {cfg.env.name} has {actions} actions; the {algo} recipe needs "
+            f"{ACTIONS[algo]} actions: env={ENVS[ACTIONS[algo]]}"
         )
     if cfg.preset not in PRESETS:
         raise ValueError(f"preset={cfg.preset} is unknown; valid choices: {', '.join(PRESETS)}")
@@ -487,6 +487,12 @@ class Agent:
     after_batch: Callable[[int], None] = field(default=lambda frames: None)
 
 
+def _due(frames: int, last: int, every: int) -> bool:
+    """Whether a multiple of ``every`` was crossed since ``last``: the same schedule whether a
+    run was resumed or not, and for every seed."""
+    return frames // int(every) > last // int(every)
+
+
 def make_collector(
     cfg: DictConfig, policy: nn.Module, total_frames: int, init_random: int, device: torch.device
 ):
@@ -603,7 +609,8 @@ def train(
         agent.after_batch(frames)
         bar.update(batch.numel())
 
-        if frames - last_log >= b.log_every:
+        done = frames >= total
+        if _due(frames, last_log, b.log_every) or done:
             metrics = throughput(frames, updates)
             if recent_returns:
                 metrics["train/return"] = float(np.mean(recent_returns))
@@ -617,7 +624,7 @@ def train(
                 postfix["interval"] = f"[{support.v_min.item():.3g}, {support.v_max.item():.3g}]"
             bar.set_postfix(postfix)
             last_log = frames
-        if frames - last_eval >= b.eval_every or frames >= total:
+        if _due(frames, last_eval, b.eval_every) or done:
             agent.eval_policy.eval()
             ret = evaluate(
                 eval_env,
@@ -629,7 +636,7 @@ def train(
             metrics["eval/return"] = ret
             log_metrics(logger, {"eval/return": ret}, frames)
             last_eval = frames
-        if frames - last_ckpt >= b.checkpoint_every or frames >= total or exit_flag.requested:
+        if _due(frames, last_ckpt, b.checkpoint_every) or done or exit_flag.requested:
             save()
             last_ckpt = frames
         if exit_flag.requested:

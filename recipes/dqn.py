@@ -51,7 +51,7 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> common.Agent:
             spec=spec,
             in_keys=[obs_key],
         )
-        loss = DistributionalDQNLoss(actor, delay_value=True)
+        loss = DistributionalDQNLoss(actor, gamma=cfg.optim.gamma, delay_value=True)
     else:
         actor = CategoricalQValueActor(
             common.q_network(cfg, env, num_actions * support.num_bins),

@@ -37,11 +37,12 @@ def _feed(support, n: int, seed: int = 0, scale: float = 50.0) -> None:
         support.update(target, reward)
 
 
-def test_adaptive_support_expands_to_cover_then_settles():
+@pytest.mark.parametrize("targets", ["outside", "all"])
+def test_adaptive_support_expands_to_cover_then_settles(targets):
     """Targets from U[-500, 300], support started at [-1, 1]: covered within 1000 updates
     (the interval grows by exp(lr) = 1% an update while targets lie far outside, so 690
-    updates reach 1000), then stable."""
-    support = AdaptiveSupport(-1.0, 1.0, num_bins=51, lr=0.01)
+    updates reach 1000), then stable, with either objective."""
+    support = AdaptiveSupport(-1.0, 1.0, num_bins=51, lr=0.01, targets=targets)
     gen = torch.Generator().manual_seed(0)
 
     def batch(n=256):
@@ -60,8 +61,9 @@ def test_adaptive_support_expands_to_cover_then_settles():
     assert max(abs(w - width.item()) for w in widths) / width.item() < 0.05
 
 
-def test_adaptive_support_does_not_grow_when_targets_are_covered():
-    support = AdaptiveSupport(-1000.0, 1000.0, num_bins=51)
+@pytest.mark.parametrize("targets", ["outside", "all"])
+def test_adaptive_support_does_not_grow_when_targets_are_covered(targets):
+    support = AdaptiveSupport(-1000.0, 1000.0, num_bins=51, targets=targets)
     gen = torch.Generator().manual_seed(0)
     for _ in range(1000):
         support.update(torch.rand(256, generator=gen) * 10 - 5)
@@ -69,12 +71,15 @@ def test_adaptive_support_does_not_grow_when_targets_are_covered():
     assert support.num_updates.item() == 1000
 
 
+@pytest.mark.parametrize("targets", ["outside", "all"])
 @pytest.mark.parametrize("encoding", ["hl_gauss", "two_hot"])
 @pytest.mark.parametrize(
     "low,high", [(-500, 300), (-100, 100), (-1e6, 1e6), (299, 301), (-290, -280), (0, 0)]
 )
-def test_closed_form_gradient_matches_autograd(encoding, low, high):
-    support = AdaptiveSupport(-300.0, 300.0, 101, encoding=encoding, track_centre=True).double()
+def test_closed_form_gradient_matches_autograd(encoding, low, high, targets):
+    support = AdaptiveSupport(
+        -300.0, 300.0, 101, encoding=encoding, track_centre=True, targets=targets
+    ).double()
     support.centre.fill_(7.0)
     gen = torch.Generator().manual_seed(1)
     target = torch.rand(200, generator=gen, dtype=torch.float64) * (high - low) + low
@@ -82,6 +87,17 @@ def test_closed_form_gradient_matches_autograd(encoding, low, high):
     (expected,) = torch.autograd.grad(support.support_loss(target, log_half_width), log_half_width)
     got = support.support_loss_grad(target)
     assert got.item() == pytest.approx(expected.item(), rel=1e-6, abs=1e-12)
+
+
+def test_outside_objective_ignores_targets_near_the_edge_inside():
+    """The saturated-critic fixed point: targets gamma * c_m sit within a sigma of the edge.
+    The paper's objective keeps widening the support for them; "outside" does not."""
+    for targets, grows in (("all", True), ("outside", False)):
+        support = AdaptiveSupport(-10.0, 10.0, 51, targets=targets)
+        edge_target = torch.full((64,), 0.99 * support.centres[-1].item())
+        for _ in range(100):
+            support.update(edge_target)
+        assert (support.half_width.item() > 10.5) == grows, targets
 
 
 def test_adaptive_step_descends_the_projection_error():
@@ -238,6 +254,7 @@ BAD_ARGUMENTS = [
     (AdaptiveSupport, dict(num_bins=0), "num_bins must be an integer >= 2"),
     (AdaptiveSupport, dict(lr=0.0), "lr must be > 0"),
     (AdaptiveSupport, dict(max_grad=-1.0), "max_grad must be > 0"),
+    (AdaptiveSupport, dict(targets="some"), r"targets must be one of \('outside', 'all'\)"),
     (AdaptiveSupport, dict(centre_momentum=0.0), r"centre_momentum must lie in \(0, 1\]"),
     (AdaptiveSupport, dict(sigma_ratio=math.inf), "sigma_ratio must be finite"),
     (TargetScaledSupport, dict(eta=0.0), "eta must be > 0"),

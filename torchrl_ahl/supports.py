@@ -353,6 +353,16 @@ class AdaptiveSupport(Support):
       optimiser state;
     - far-away targets: the encoding keeps its gradient alive where ``Z`` underflows (see
       :func:`torchrl_ahl.functional.hl_gauss_probs`);
+    - which targets drive the interval: ``targets="all"`` is the paper's objective, the mean
+      squared projection error of every target. The default ``targets="outside"`` keeps the
+      same objective but counts only the targets outside ``[v_min, v_max]`` (the others add 0).
+      The reason is a runaway of the full objective under bootstrapping: a critic whose mass
+      sits in an edge bin bootstraps targets ``r + gamma * c_m`` within about one sigma of that
+      edge, and, since widening the support widens the decoded values with it, their
+      truncation error keeps pushing the interval outwards at the full step size (seen: SAC on
+      Pendulum, values within [-1600, 0], interval grown to +-10^4 in 1,500 updates). With
+      ``"outside"`` the interval grows only while targets leave it, so it stops at the values'
+      true range (for a saturated critic: ``max |r| / (1 - gamma)``);
     - centre: ``c`` is fixed at the initial midpoint, or with ``track_centre=True`` follows an
       exponential moving average of the batch mean of the targets (the paper's ``v_mean``,
       the mean of the current value estimates).
@@ -363,6 +373,8 @@ class AdaptiveSupport(Support):
         sigma_ratio: ``sigma / bin_width``, > 0 (default 0.75).
         lr: step size of ``log xi`` (> 0, default 0.01).
         max_grad: gradient clip (> 0, default 1.0).
+        targets: ``"outside"`` (default) or ``"all"``: the targets whose projection error moves
+            the interval (see above).
         track_centre: let the centre follow the targets' mean.
         centre_momentum: weight of the newest batch in the centre's moving average, in (0, 1].
         encoding, symlog: as in :class:`Support`.
@@ -377,6 +389,7 @@ class AdaptiveSupport(Support):
         *,
         lr: float = 0.01,
         max_grad: float = 1.0,
+        targets: Literal["outside", "all"] = "outside",
         track_centre: bool = False,
         centre_momentum: float = 0.01,
         encoding: Encoding = "hl_gauss",
@@ -384,6 +397,9 @@ class AdaptiveSupport(Support):
     ) -> None:
         v_min, v_max = _check_interval(v_min, v_max)
         super().__init__(num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
+        if targets not in ("outside", "all"):
+            raise ValueError(f"targets must be one of ('outside', 'all'), got {targets!r}")
+        self.targets = targets
         self.lr = _check_positive("lr", lr)
         self.max_grad = _check_positive("max_grad", max_grad)
         self.track_centre = bool(track_centre)
@@ -407,14 +423,18 @@ class AdaptiveSupport(Support):
         return self.log_half_width.exp().detach()
 
     def support_loss(self, target: Tensor, log_half_width: Tensor | None = None) -> Tensor:
-        """Mean squared projection error of ``target`` in bin widths, as a function of
-        ``log_half_width`` (default: the current one). The objective :meth:`update` descends."""
+        """Mean squared projection error of ``target`` in bin widths (with ``targets="outside"``,
+        only the targets outside the support contribute), as a function of ``log_half_width``
+        (default: the current one). The objective :meth:`update` descends."""
         if log_half_width is None:
             log_half_width = self.log_half_width
         lower, upper = self._bounds_of(log_half_width)
         width = ((upper - lower) / self.num_bins).detach()
         probs = self._probs(target, lower, upper)
         eps = (probs * F.bin_centres(self._edges(lower, upper))).sum(-1) - target
+        if self.targets == "outside":
+            outside = ((target < lower) | (target > upper)).detach()
+            eps = torch.where(outside, eps, torch.zeros_like(eps))
         return (eps / width).pow(2).mean()
 
     def support_loss_grad(self, target: Tensor) -> Tensor:
@@ -448,7 +468,10 @@ class AdaptiveSupport(Support):
             value = t.clamp(v[0], v[-1])
             d_value = ((t > v[0]) & (t < v[-1])).to(t.dtype)
         # eps / w = (G - t) m / 2 and (d eps / d log xi) / w = (G - t G') m / 2
-        return 0.5 * m * m * ((value - t) * (value - t * d_value)).mean()
+        per_target = (value - t) * (value - t * d_value)
+        if self.targets == "outside":
+            per_target = torch.where(t.abs() > 1.0, per_target, torch.zeros_like(per_target))
+        return 0.5 * m * m * per_target.mean()
 
     def _update(self, target: Tensor, reward: Tensor | None, accept: Tensor) -> None:
         with torch.no_grad():
@@ -464,7 +487,8 @@ class AdaptiveSupport(Support):
     def extra_repr(self) -> str:
         return (
             f"v_min={self.v_min.item():.4g}, v_max={self.v_max.item():.4g}, lr={self.lr}, "
-            f"max_grad={self.max_grad}, track_centre={self.track_centre}, " + super().extra_repr()
+            f"max_grad={self.max_grad}, targets={self.targets!r}, track_centre={self.track_centre}, "
+            + super().extra_repr()
         )
 
 

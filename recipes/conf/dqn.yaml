@@ -7,6 +7,7 @@ defaults:
 algo: dqn
 preset: cpu          # cpu: short budgets for 2 cores; paper: the paper's horizons (GPU/cluster)
 seed: 0
+tag: ""              # appended to the method's name in run directories and reports, e.g. _x100
 device: cpu          # cpu, cuda, auto
 network:
   hidden: [128, 128] # MLP torso for vector observations (MinAtar and Atari use their own nets)
@@ -42,9 +43,9 @@ checkpoint:
 
 hydra:
   run:
-    dir: runs/${algo}/${env.name}/${loss.name}/seed${seed}
+    dir: runs/${algo}/${env.name}/${loss.name}${tag}/seed${seed}
   sweep:
-    dir: multirun/${algo}/${env.name}
-    subdir: ${loss.name}/seed${seed}
+    dir: multirun/${algo}
+    subdir: ${env.name}/${loss.name}${tag}/seed${seed}
   job:
     chdir: false

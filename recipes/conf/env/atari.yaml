@@ -4,6 +4,7 @@
 # 4-frame stack, end-of-life as terminal for the value target in training, rewards clipped to
 # [-1, 1] (env.clip_rewards). Frames below count agent steps (4 emulator frames each).
 kind: atari
+actions: discrete
 name: Pong
 frame_skip: 4
 sticky_actions: 0.0   # 0.25 for Machado et al. 2018's sticky actions

@@ -1,5 +1,6 @@
 # CartPole-v1 for smoke and regression runs (returns up to 500).
 kind: gym
+actions: discrete
 name: CartPole-v1
 reward_scale: 1.0    # multiplies training rewards (reward-scale study); eval returns stay raw
 max_episode_steps: 500

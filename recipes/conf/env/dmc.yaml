@@ -1,5 +1,6 @@
 # DMControl through TorchRL's DMControlEnv: env.domain=finger env.task=spin, or fish / swim.
 kind: dmc
+actions: continuous
 name: ${.domain}-${.task}
 domain: finger
 task: spin

@@ -2,6 +2,7 @@
 # 10x10xC grid, the CPU-scale stand-in for Atari. env.name=<Game>. Paper preset: the MinAtar
 # paper's DQN (5M frames, 100k buffer, target every 1000 updates, epsilon 1 -> 0.1 over 100k).
 kind: minatar
+actions: discrete
 name: Breakout
 reward_scale: 1.0
 max_episode_steps: 10000

@@ -1,6 +1,7 @@
 # Gymnasium MuJoCo v5: env.name=HalfCheetah-v5, Hopper-v5, Walker2d-v5, Ant-v5, Humanoid-v5,
 # HumanoidStandup-v5. Paper preset: 5M steps, 1M buffer, 25k random steps (the paper's horizon).
 kind: gym
+actions: continuous
 name: HalfCheetah-v5
 reward_scale: 1.0
 max_episode_steps: 1000

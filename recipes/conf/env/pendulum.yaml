@@ -1,5 +1,6 @@
 # Pendulum-v1 for smoke and regression runs of SAC and TD3 (returns from about -1500 to -150).
 kind: gym
+actions: continuous
 name: Pendulum-v1
 reward_scale: 1.0
 max_episode_steps: 200

@@ -8,4 +8,5 @@ support:
   sigma_ratio: 0.75
   lr: 0.01
   max_grad: 1.0
+  targets: outside    # "all": the paper's objective over every target (see AdaptiveSupport)
   track_centre: false
