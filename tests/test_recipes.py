@@ -32,7 +32,6 @@ ENV = {**os.environ, "RL_WARNINGS": "False", "OMP_NUM_THREADS": "1"}
 
 def tiny(algo: str, run_dir: Path, *overrides: str):
     """A composed config with a budget of a few hundred frames."""
-    env = "cartpole" if algo == "dqn" else "pendulum"
     with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
         return compose(
             config_name=algo,

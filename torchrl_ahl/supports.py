@@ -487,7 +487,8 @@ class AdaptiveSupport(Support):
     def extra_repr(self) -> str:
         return (
             f"v_min={self.v_min.item():.4g}, v_max={self.v_max.item():.4g}, lr={self.lr}, "
-            f"max_grad={self.max_grad}, targets={self.targets!r}, track_centre={self.track_centre}, "
+            f"max_grad={self.max_grad}, targets={self.targets!r}, "
+            f"track_centre={self.track_centre}, "
             + super().extra_repr()
         )
 
