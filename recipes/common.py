@@ -52,6 +52,7 @@ from torchrl.envs import (
     RewardSum,
     StepCounter,
     TransformedEnv,
+    UnsqueezeTransform,
     set_exploration_type,
 )
 from torchrl.modules import MLP, ConvNet
@@ -62,30 +63,10 @@ from torchrl_ahl import DIAGNOSTIC_KEYS, Support
 
 # -- configuration checks ---------------------------------------------------------------------
 
-LOSSES = {
-    "dqn": (
-        "mse",
-        "hl_gauss",
-        "ahl_gauss",
-        "two_hot",
-        "target_scaled",
-        "reward_range",
-        "reward_norm",
-        "running_stats",
-        "c51",
-    ),
-    "sac": (
-        "mse",
-        "hl_gauss",
-        "ahl_gauss",
-        "two_hot",
-        "target_scaled",
-        "reward_range",
-        "reward_norm",
-        "running_stats",
-    ),
-}
-LOSSES["td3"] = LOSSES["sac"]
+_CONTINUOUS_LOSSES = ("mse", "hl_gauss", "ahl_gauss", "two_hot", "target_scaled",
+                      "reward_range", "reward_norm", "running_stats")
+LOSSES = {"dqn": (*_CONTINUOUS_LOSSES, "c51"), "sac": _CONTINUOUS_LOSSES,
+          "td3": _CONTINUOUS_LOSSES}
 ACTIONS = {"dqn": "discrete", "sac": "continuous", "td3": "continuous"}
 ENVS = {"discrete": "cartpole, minatar, atari", "continuous": "pendulum, mujoco, dmc"}
 PRESETS = ("cpu", "paper")
@@ -185,9 +166,10 @@ def make_env(cfg: DictConfig, *, train: bool, device: torch.device | str = "cpu"
         ]
     elif e.kind == "atari":
         base = _atari_base(e, train)
+        # frames stay uint8 (a quarter of the replay memory); the network scales them
         transforms += [
-            DTypeCastTransform(torch.uint8, torch.float32, in_keys=["pixels"]),
-            CatFrames(N=4, dim=-3, in_keys=["pixels"]),
+            UnsqueezeTransform(-3, in_keys=["observation"]),
+            CatFrames(N=4, dim=-3, in_keys=["observation"]),
         ]
         if train:
             transforms.append(EndOfLifeTransform())
@@ -202,16 +184,20 @@ def make_env(cfg: DictConfig, *, train: bool, device: torch.device | str = "cpu"
     return TransformedEnv(base, Compose(*transforms))
 
 
-def observation_key(cfg: DictConfig) -> str:
-    return "pixels" if cfg.env.kind == "atari" else "observation"
-
-
 # -- networks ---------------------------------------------------------------------------------
+
+
+class ScaleFrames(nn.Module):
+    """uint8 frames to floats in [0, 1]."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.float() / 255.0
 
 
 def nature_cnn(out_features: int) -> nn.Module:
     """Mnih et al. 2015: three convolutions (32x8x8/4, 64x4x4/2, 64x3x3/1) and 512 units."""
     return nn.Sequential(
+        ScaleFrames(),
         ConvNet(
             in_features=4,
             num_cells=[32, 64, 64],
@@ -592,6 +578,9 @@ def train(
             buffer if cfg.checkpoint.save_buffer else None,
         )
 
+    update = agent.update
+    if cfg.compile.enabled:
+        update = torch.compile(agent.update, mode=cfg.compile.mode)
     loss_td = None
     for batch in collector:
         batch = batch.reshape(-1)
@@ -601,7 +590,7 @@ def train(
         if frames >= b.init_random_frames and len(buffer) >= cfg.optim.batch_size:
             for _ in range(int(cfg.optim.updates_per_batch)):
                 sample = buffer.sample().to(device)
-                loss_td = agent.update(sample, updates)
+                loss_td = update(sample, updates)
                 updates += 1
                 if cfg.replay_buffer.prioritized:
                     buffer.update_tensordict_priority(sample)

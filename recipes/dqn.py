@@ -28,7 +28,7 @@ from torchrl_ahl import AHLGaussianDQNLoss, CategoricalQValueActor
 def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> common.Agent:
     spec = env.action_spec
     num_actions = spec.shape[-1]
-    obs_key = common.observation_key(cfg)
+    obs_key = "observation"
     support = common.make_support(cfg)
     name = cfg.loss.name
     if name == "mse":

@@ -85,6 +85,21 @@ def test_every_loss_trains_and_logs(algo, loss, tmp_path):
     assert (info["algo"], info["loss"]) == (algo, loss)
 
 
+@pytest.mark.parametrize("algo,env", [
+    ("dqn", ["env=minatar", "env.name=Breakout"]),
+    ("dqn", ["env=minatar", "env.name=SpaceInvaders", "loss=c51"]),
+    ("dqn", ["env=atari", "env.name=Pong", "env.max_episode_steps=200"]),
+    ("sac", ["env=mujoco", "env.name=HalfCheetah-v5", "env.max_episode_steps=100"]),
+    ("td3", ["env=dmc", "env.domain=finger", "env.task=spin", "env.max_episode_steps=100"]),
+])
+def test_every_environment_kind_runs(algo, env, tmp_path):
+    kind = env[0].split("=")[1]
+    cfg = tiny(algo, tmp_path, *env, f"env.budget.cpu.buffer_size=1000")
+    assert cfg.env.kind == ("gym" if kind == "mujoco" else kind)
+    metrics = common.train(cfg, algo, BUILDERS[algo])
+    assert np.isfinite(metrics["eval/return"])
+
+
 def test_prioritized_replay_option(tmp_path):
     cfg = tiny("dqn", tmp_path, "replay_buffer.prioritized=true")
     assert np.isfinite(common.train(cfg, "dqn", dqn.build)["eval/return"])

@@ -529,7 +529,30 @@ def _check_gamma(gamma: float) -> float:
     return _check_unit_interval("gamma", gamma, low_open=False, high_open=True)
 
 
-class RewardRangeSupport(IntervalSupport):
+class _RewardSupport(IntervalSupport):
+    """A heuristic support computed from the rewards seen so far and the discount."""
+
+    def __init__(
+        self,
+        v_min: float = -10.0,
+        v_max: float = 10.0,
+        num_bins: int = 51,
+        sigma_ratio: float = 0.75,
+        *,
+        gamma: float = 0.99,
+        encoding: Encoding = "hl_gauss",
+        symlog: bool = False,
+    ) -> None:
+        super().__init__(v_min, v_max, num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
+        self.gamma = _check_gamma(gamma)
+
+    def _rewards(self, reward: Tensor | None) -> Tensor:
+        if reward is None:
+            raise ValueError(f"{type(self).__name__}.update needs the rewards (reward=None given)")
+        return reward
+
+
+class RewardRangeSupport(_RewardSupport):
     """Method 2 of the AHL paper: ``[r_min / (1 - gamma), r_max / (1 - gamma)]``.
 
     ``r_min`` and ``r_max`` are the extreme rewards seen so far. Both include 0, the value of a
@@ -543,43 +566,27 @@ class RewardRangeSupport(IntervalSupport):
         gamma: discount, in [0, 1).
     """
 
-    def __init__(
-        self,
-        v_min: float = -10.0,
-        v_max: float = 10.0,
-        num_bins: int = 51,
-        sigma_ratio: float = 0.75,
-        *,
-        gamma: float = 0.99,
-        encoding: Encoding = "hl_gauss",
-        symlog: bool = False,
-    ) -> None:
-        super().__init__(v_min, v_max, num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
-        self.gamma = _check_gamma(gamma)
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
         self.register_buffer("reward_min", torch.zeros(()))
         self.register_buffer("reward_max", torch.zeros(()))
 
     def _update(self, target: Tensor, reward: Tensor | None, accept: Tensor) -> None:
-        if reward is None:
-            raise ValueError(f"{type(self).__name__}.update needs the rewards (reward=None given)")
+        reward = self._rewards(reward)
         with torch.no_grad():
-            r_min = torch.where(
-                accept, torch.minimum(self.reward_min, reward.min()), self.reward_min
-            )
-            r_max = torch.where(
-                accept, torch.maximum(self.reward_max, reward.max()), self.reward_max
-            )
-            self.reward_min.copy_(r_min)
-            self.reward_max.copy_(r_max)
-            seen = accept & (r_max > r_min)
+            low = torch.minimum(self.reward_min, reward.min())
+            high = torch.maximum(self.reward_max, reward.max())
+            self.reward_min.copy_(torch.where(accept, low, self.reward_min))
+            self.reward_max.copy_(torch.where(accept, high, self.reward_max))
+            seen = accept & (self.reward_max > self.reward_min)
             self._set_interval(
-                self._to_space(r_min / (1 - self.gamma)),
-                self._to_space(r_max / (1 - self.gamma)),
+                self._to_space(self.reward_min / (1 - self.gamma)),
+                self._to_space(self.reward_max / (1 - self.gamma)),
                 seen,
             )
 
 
-class NormalisedRewardSupport(IntervalSupport):
+class NormalisedRewardSupport(_RewardSupport):
     """Method 3 of the AHL paper: rewards scaled to ``[-1, 1]``, support ``+-1 / (1 - gamma)``.
 
     The critic here stays in the environment's units, so instead of dividing the rewards by
@@ -593,24 +600,12 @@ class NormalisedRewardSupport(IntervalSupport):
         gamma: discount, in [0, 1).
     """
 
-    def __init__(
-        self,
-        v_min: float = -10.0,
-        v_max: float = 10.0,
-        num_bins: int = 51,
-        sigma_ratio: float = 0.75,
-        *,
-        gamma: float = 0.99,
-        encoding: Encoding = "hl_gauss",
-        symlog: bool = False,
-    ) -> None:
-        super().__init__(v_min, v_max, num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
-        self.gamma = _check_gamma(gamma)
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
         self.register_buffer("reward_scale", torch.zeros(()))
 
     def _update(self, target: Tensor, reward: Tensor | None, accept: Tensor) -> None:
-        if reward is None:
-            raise ValueError(f"{type(self).__name__}.update needs the rewards (reward=None given)")
+        reward = self._rewards(reward)
         with torch.no_grad():
             scale = torch.maximum(self.reward_scale, reward.abs().max())
             self.reward_scale.copy_(torch.where(accept, scale, self.reward_scale))

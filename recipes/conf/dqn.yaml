@@ -9,6 +9,9 @@ preset: cpu          # cpu: short budgets for 2 cores; paper: the paper's horizo
 seed: 0
 tag: ""              # appended to the method's name in run directories and reports, e.g. _x100
 device: cpu          # cpu, cuda, auto
+compile:
+  enabled: false     # torch.compile the update (a GPU speed-up; none seen on CPU)
+  mode: null         # e.g. reduce-overhead
 network:
   hidden: [128, 128] # MLP torso for vector observations (MinAtar and Atari use their own nets)
   num_bins: 51
@@ -20,7 +23,7 @@ collector:
   frames_per_batch: 4
   num_workers: 1     # >1: MultiSyncCollector with that many environment processes
 optim:
-  lr: 1.0e-3
+  lr: 2.5e-4
   adam_eps: 1.0e-8
   batch_size: 64
   gamma: 0.99

@@ -9,6 +9,9 @@ preset: cpu          # cpu: short budgets for 2 cores; paper: the paper's horizo
 seed: 0
 tag: ""              # appended to the method's name in run directories and reports, e.g. _x100
 device: cpu          # cpu, cuda, auto
+compile:
+  enabled: false     # torch.compile the update (a GPU speed-up; none seen on CPU)
+  mode: null         # e.g. reduce-overhead
 network:
   hidden: [256, 256] # actor and critic MLPs
   num_bins: 51

@@ -1,0 +1,50 @@
+"""Regression runs: short fixed-seed trainings through the recipes that must reach a return.
+
+The metric is the mean evaluation return over the second half of the run (evaluations every
+2,000 frames, 5 deterministic episodes each), which is less sensitive to the last evaluation's
+luck than the final return. Thresholds were set from measured runs on the 2-core CI machine;
+each test prints its value so the margin can be read from the log (pytest -s), and the
+measured values and margins are stated in the closing note of the recipes issue.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import report  # noqa: E402
+
+ENV = {**os.environ, "RL_WARNINGS": "False", "OMP_NUM_THREADS": "1"}
+
+RUNS = {
+    # random policy: about 20; measured (seed 0): see the module docstring
+    "dqn_cartpole_ahl": (["dqn.py", "env=cartpole", "loss=ahl_gauss", "seed=0",
+                          "env.budget.cpu.total_frames=24000"], 300.0),
+    # random policy: about -1300; a swung-up pendulum: about -150
+    "sac_pendulum_ahl": (["sac.py", "env=pendulum", "loss=ahl_gauss", "seed=0",
+                          "env.budget.cpu.total_frames=8000"], -400.0),
+}
+
+
+@pytest.mark.regression
+@pytest.mark.parametrize("name", sorted(RUNS))
+def test_reaches_threshold(name, tmp_path):
+    args, threshold = RUNS[name]
+    command = [sys.executable, str(ROOT / "recipes" / args[0]), *args[1:],
+               f"hydra.run.dir={tmp_path}", "env.budget.cpu.eval_every=2000",
+               "logger.eval_episodes=5", "logger.progress=false"]
+    subprocess.run(command, check=True, capture_output=True, env=ENV, timeout=900)
+    steps, returns = report.read_scalar(tmp_path, "eval/return")
+    second_half = returns[steps > steps[-1] / 2]
+    value = float(np.mean(second_half))
+    print(f"{name}: evaluations {np.round(returns, 1).tolist()}, second-half mean {value:.1f}, "
+          f"threshold {threshold}")
+    assert value >= threshold
