@@ -94,7 +94,7 @@ def test_every_loss_trains_and_logs(algo, loss, tmp_path):
 ])
 def test_every_environment_kind_runs(algo, env, tmp_path):
     kind = env[0].split("=")[1]
-    cfg = tiny(algo, tmp_path, *env, f"env.budget.cpu.buffer_size=1000")
+    cfg = tiny(algo, tmp_path, *env, "env.budget.cpu.buffer_size=1000")
     assert cfg.env.kind == ("gym" if kind == "mujoco" else kind)
     metrics = common.train(cfg, algo, BUILDERS[algo])
     assert np.isfinite(metrics["eval/return"])
