@@ -355,14 +355,17 @@ class AdaptiveSupport(Support):
       :func:`torchrl_ahl.functional.hl_gauss_probs`);
     - which targets drive the interval: ``targets="all"`` is the paper's objective, the mean
       squared projection error of every target. The default ``targets="outside"`` keeps the
-      same objective but counts only the targets outside ``[v_min, v_max]`` (the others add 0).
+      same objective but counts only the targets beyond the outer bin centres ``c_1`` and
+      ``c_m`` (the others add 0).
       The reason is a runaway of the full objective under bootstrapping: a critic whose mass
       sits in an edge bin bootstraps targets ``r + gamma * c_m`` within about one sigma of that
       edge, and, since widening the support widens the decoded values with it, their
       truncation error keeps pushing the interval outwards at the full step size (seen: SAC on
       Pendulum, values within [-1600, 0], interval grown to +-10^4 in 1,500 updates). With
-      ``"outside"`` the interval grows only while targets leave it, so it stops at the values'
-      true range (for a saturated critic: ``max |r| / (1 - gamma)``);
+      ``"outside"`` the interval grows only while targets fall beyond the outer centres: a
+      critic saturated in the top bin bootstraps ``r + gamma * c_m > c_m`` exactly while
+      ``c_m < r / (1 - gamma)``, so the interval still grows to the values' true range, and
+      stops there;
     - centre: ``c`` is fixed at the initial midpoint, or with ``track_centre=True`` follows an
       exponential moving average of the batch mean of the targets (the paper's ``v_mean``,
       the mean of the current value estimates).
@@ -433,7 +436,8 @@ class AdaptiveSupport(Support):
         probs = self._probs(target, lower, upper)
         eps = (probs * F.bin_centres(self._edges(lower, upper))).sum(-1) - target
         if self.targets == "outside":
-            outside = ((target < lower) | (target > upper)).detach()
+            centres = F.bin_centres(self._edges(lower, upper)).detach()
+            outside = (target < centres[..., 0]) | (target > centres[..., -1])
             eps = torch.where(outside, eps, torch.zeros_like(eps))
         return (eps / width).pow(2).mean()
 
@@ -469,8 +473,9 @@ class AdaptiveSupport(Support):
             d_value = ((t > v[0]) & (t < v[-1])).to(t.dtype)
         # eps / w = (G - t) m / 2 and (d eps / d log xi) / w = (G - t G') m / 2
         per_target = (value - t) * (value - t * d_value)
-        if self.targets == "outside":
-            per_target = torch.where(t.abs() > 1.0, per_target, torch.zeros_like(per_target))
+        if self.targets == "outside":  # beyond the outer centres, at +-(1 - 1 / m)
+            outside = (t < v[0]) | (t > v[-1])
+            per_target = torch.where(outside, per_target, torch.zeros_like(per_target))
         return 0.5 * m * m * per_target.mean()
 
     def _update(self, target: Tensor, reward: Tensor | None, accept: Tensor) -> None:
