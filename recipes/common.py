@@ -156,7 +156,8 @@ def make_env(cfg: DictConfig, *, train: bool, device: torch.device | str = "cpu"
         import gymnasium as gym
         from minatar import gym as minatar_gym
 
-        minatar_gym.register_envs()
+        if f"MinAtar/{e.name}-v1" not in gym.registry:
+            minatar_gym.register_envs()
         base = GymWrapper(
             gym.make(f"MinAtar/{e.name}-v1"), categorical_action_encoding=False, device=device
         )

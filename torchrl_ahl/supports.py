@@ -121,9 +121,9 @@ class Support(nn.Module):
         self.num_bins = num_bins
         self.encoding = encoding
         self.symlog = bool(symlog)
-        self.register_buffer(
-            "_unit_edges", torch.linspace(0.0, 1.0, num_bins + 1), persistent=False
-        )
+        # float64 constants, cast where used, so that .double() keeps them exact
+        unit = torch.linspace(0.0, 1.0, num_bins + 1, dtype=torch.float64)
+        self.register_buffer("_unit_edges", unit, persistent=False)
         self.register_buffer("num_skipped_updates", torch.zeros((), dtype=torch.long))
 
     # -- the interval -------------------------------------------------------------------------
@@ -410,6 +410,21 @@ class AdaptiveSupport(Support):
             "centre_momentum", centre_momentum, low_open=True, high_open=False
         )
         self.register_buffer("log_half_width", torch.tensor(math.log((v_max - v_min) / 2)))
+        # constants of the closed-form gradient, in half-widths from the centre
+        u = 2.0 * self._unit_edges - 1.0
+        v = F.bin_centres(u)
+        k = num_bins / (2.0 * math.sqrt(2.0) * self.sigma_ratio)
+        d_v = torch.zeros(num_bins + 1, dtype=torch.float64)  # sum_i v_i dg_i = sum_j g_j d_v[j]
+        d_v[1:] += v
+        d_v[:-1] -= v
+        d_total = torch.zeros(num_bins + 1, dtype=torch.float64)
+        d_total[0], d_total[-1] = -1.0, 1.0
+        self.register_buffer("_unit_centres", v, persistent=False)
+        self.register_buffer("_scaled_edges", k * u, persistent=False)
+        self.register_buffer("_value_and_total", torch.stack([v, torch.ones_like(v)], -1),
+                             persistent=False)
+        self.register_buffer("_d_value_and_total", torch.stack([d_v, d_total], -1),
+                             persistent=False)
         self.register_buffer("centre", torch.tensor((v_max + v_min) / 2))
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
 
@@ -454,18 +469,17 @@ class AdaptiveSupport(Support):
         """
         m = self.num_bins
         t = (target - self.centre) / self.log_half_width.exp()
-        u = (2.0 * self._unit_edges - 1.0).to(t.dtype)
-        v = F.bin_centres(u)
+        v = self._unit_centres.to(t.dtype)
         if self.encoding == "hl_gauss":
             k = m / (2.0 * math.sqrt(2.0) * self.sigma_ratio)
             t_max = 1.0 + 2.0 * F._FAR_SIGMAS * self.sigma_ratio / m
-            z = ((u - t.clamp(-t_max, t_max).unsqueeze(-1)) * k).clamp(-F._Z_MAX, F._Z_MAX)
-            mass = F.gaussian_bin_mass(z)
-            total = mass.sum(-1)
-            value = (mass @ v) / total
+            z = (self._scaled_edges.to(t.dtype) - (k * t.clamp(-t_max, t_max)).unsqueeze(-1))
+            z = z.clamp(-F._Z_MAX, F._Z_MAX)
+            # [sum_i M_i v_i, Z] and [sum_i v_i (g_i - g_{i-1}), g_m - g_0] as two matmuls
+            mass_v, total = (F.gaussian_bin_mass(z) @ self._value_and_total.to(t.dtype)).unbind(-1)
+            value = mass_v / total
             g = torch.exp(-z * z)
-            d_mass_v = (g[..., 1:] - g[..., :-1]) @ v
-            d_total = g[..., -1] - g[..., 0]
+            d_mass_v, d_total = (g @ self._d_value_and_total.to(t.dtype)).unbind(-1)
             d_value = (-2.0 * k / math.sqrt(math.pi)) * (d_mass_v - value * d_total) / total
             d_value = torch.where(t.abs() < t_max, d_value, torch.zeros_like(d_value))
         else:
