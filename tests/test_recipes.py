@@ -100,8 +100,13 @@ def test_every_environment_kind_runs(algo, env, tmp_path):
     assert np.isfinite(metrics["eval/return"])
 
 
-def test_prioritized_replay_option(tmp_path):
-    cfg = tiny("dqn", tmp_path, "replay_buffer.prioritized=true")
+@pytest.mark.parametrize("options", [
+    ["replay_buffer.prioritized=true"],
+    ["replay_buffer.storage=memmap", "logger.backend=tensorboard"],
+    ["collector.num_workers=2"],
+])
+def test_collector_buffer_and_logger_options(options, tmp_path):
+    cfg = tiny("dqn", tmp_path, *options)
     assert np.isfinite(common.train(cfg, "dqn", dqn.build)["eval/return"])
 
 
