@@ -13,7 +13,7 @@ from scipy.stats import norm
 
 from torchrl_ahl import functional as F
 
-SETTINGS = settings(max_examples=150, deadline=None)
+SETTINGS = settings(max_examples=150, deadline=None, derandomize=True)  # same cases in CI
 
 
 def reference_hl_gauss(y: float, edges: np.ndarray, sigma: float) -> np.ndarray:

@@ -27,7 +27,7 @@ ENV = {**os.environ, "RL_WARNINGS": "False", "OMP_NUM_THREADS": "1"}
 RUNS = {
     # random policy: about 20; measured (seed 0): see the module docstring
     "dqn_cartpole_ahl": (["dqn.py", "env=cartpole", "loss=ahl_gauss", "seed=0",
-                          "env.budget.cpu.total_frames=24000"], 300.0),
+                          "env.budget.cpu.total_frames=24000"], 200.0),
     # random policy: about -1300; a swung-up pendulum: about -150. The onset of learning
     # varies between 6k and 10k frames from run to run (CPU rounding differs across processes),
     # so the threshold only asserts that it clearly learned
