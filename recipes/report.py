@@ -84,13 +84,12 @@ def curves(runs: list[Path], name: str) -> tuple[np.ndarray, np.ndarray] | None:
     return grid, values
 
 
-def _band(ax, grid, values, label, rng, color=None, log=False):
+def _band(ax, grid, values, label, rng, color=None, linestyle="-"):
+    """Mean over seeds with its 95% bootstrap band; returns the line's colour."""
     mean = values.mean(0)
     lo_hi = np.array([bootstrap_ci(values[:, i], rng) for i in range(values.shape[1])])
-    (line,) = ax.plot(grid, mean, label=f"{label} (n={len(values)})", color=color)
+    (line,) = ax.plot(grid, mean, label=label, color=color, linestyle=linestyle)
     ax.fill_between(grid, lo_hi[:, 0], lo_hi[:, 1], alpha=0.2, color=line.get_color())
-    if log:
-        ax.set_yscale("log")
     return line.get_color()
 
 
@@ -110,7 +109,10 @@ def _figure(n: int, height: float = 3.6):
     return fig, list(axes.flat)
 
 
-def plot_metric(tasks, name: str, ylabel: str, path: Path, rng, log=False) -> bool:
+def plot_metric(tasks, name: str, ylabel: str, path: Path, rng, *, log: bool = False,
+                lower: str | None = None, title: str = "") -> bool:
+    """One panel per task, one band per method; ``lower`` adds a dashed second metric in the
+    method's colour (``v_min`` under ``v_max``)."""
     panels = [
         (task, methods)
         for task, methods in tasks.items()
@@ -122,43 +124,21 @@ def plot_metric(tasks, name: str, ylabel: str, path: Path, rng, log=False) -> bo
     for ax, ((algo, env), methods) in zip(axes, panels, strict=False):
         for loss, runs in methods.items():
             c = curves(runs, name)
-            if c is not None:
-                if log:
-                    c = (c[0], np.maximum(np.abs(c[1]), 1e-12))
-                _band(ax, *c, loss, rng, log=log)
-        ax.set_title(f"{algo.upper()} on {env}")
+            if c is None:
+                continue
+            if log:
+                c = (c[0], np.maximum(np.abs(c[1]), 1e-12))
+            color = _band(ax, *c, f"{loss} (n={len(c[1])})", rng)
+            second = curves(runs, lower) if lower else None
+            if second is not None:
+                _band(ax, *second, None, rng, color=color, linestyle="--")
+        if log:
+            ax.set_yscale("log")
+        elif lower:
+            ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_title(f"{algo.upper()} on {env}{title}")
         ax.set_xlabel("environment frames")
         ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
-
-
-def plot_interval(tasks, path: Path, rng) -> bool:
-    panels = [
-        (task, methods)
-        for task, methods in tasks.items()
-        if any(curves(runs, "train/v_max") is not None for runs in methods.values())
-    ]
-    if not panels:
-        return False
-    fig, axes = _figure(len(panels))
-    for ax, ((algo, env), methods) in zip(axes, panels, strict=False):
-        for loss, runs in methods.items():
-            upper, lower = curves(runs, "train/v_max"), curves(runs, "train/v_min")
-            if upper is None or lower is None:
-                continue
-            color = _band(ax, *upper, loss, rng)
-            ax.plot(lower[0], lower[1].mean(0), color=color, linestyle="--")
-            lo = np.array([bootstrap_ci(lower[1][:, i], rng) for i in range(lower[1].shape[1])])
-            ax.fill_between(lower[0], lo[:, 0], lo[:, 1], alpha=0.2, color=color)
-        ax.set_yscale("symlog", linthresh=1.0)
-        ax.set_title(f"{algo.upper()} on {env}: support interval")
-        ax.set_xlabel("environment frames")
-        ax.set_ylabel("v_max (solid), v_min (dashed)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
@@ -206,7 +186,8 @@ def make_report(roots: list[Path], out: Path, seed: int = 0) -> list[Path]:
     written = []
     if plot_metric(tasks, "eval/return", "evaluation return", out / "returns.png", rng):
         written.append(out / "returns.png")
-    if plot_interval(tasks, out / "interval.png", rng):
+    if plot_metric(tasks, "train/v_max", "v_max (solid), v_min (dashed)", out / "interval.png",
+                   rng, lower="train/v_min", title=": support interval"):
         written.append(out / "interval.png")
     if plot_metric(
         tasks,
