@@ -305,8 +305,8 @@ def test_support_is_held_once(algo):
     critic = loss.value_network if algo == "dqn" else loss.qvalue_network
     decoders = [m for m in critic.modules() if isinstance(m, SupportDecoder)]
     assert decoders and all(d.support is support for d in decoders)
-    keys = [k for k in loss.state_dict() if "log_half_width" in k]
-    assert keys == ["support.log_half_width"]
+    keys = [k for k in loss.state_dict() if k.endswith(("lower", "upper"))]
+    assert keys == ["support.lower", "support.upper"]
     assert all(
         "support" not in ".".join(k)
         for k in getattr(loss, f"target_{CRITIC_PARAMS[algo]}").keys(True, True)

@@ -80,7 +80,8 @@ def test_closed_form_gradient_matches_autograd(encoding, low, high, targets):
     support = AdaptiveSupport(
         -300.0, 300.0, 101, encoding=encoding, track_centre=True, targets=targets
     ).double()
-    support.centre.fill_(7.0)
+    support.lower.add_(7.0)  # centre 7
+    support.upper.add_(7.0)
     gen = torch.Generator().manual_seed(1)
     target = torch.rand(200, generator=gen, dtype=torch.float64) * (high - low) + low
     log_half_width = support.log_half_width.clone().requires_grad_(True)
@@ -98,6 +99,33 @@ def test_outside_objective_ignores_targets_near_the_edge_inside():
         for _ in range(100):
             support.update(edge_target)
         assert (support.half_width.item() > 10.5) == grows, targets
+
+
+@pytest.mark.parametrize("encoding", ["hl_gauss", "two_hot"])
+def test_cpu_shortcuts_match_the_dense_computation(encoding, monkeypatch):
+    """On the eager CPU path only the targets outside are evaluated, and a batch with none
+    outside leaves the interval as it is; the dense path (taken on GPUs and under
+    torch.compile) must give the same gradient and the same intervals."""
+    gen = torch.Generator().manual_seed(3)
+    batches = [torch.randn(128, generator=gen) * scale for scale in (0.5, 40.0, 3.0, 0.1, 80.0)]
+    batches += [torch.rand(128, generator=gen) - 0.5 for _ in range(5)]  # none outside
+
+    def run(dense: bool) -> tuple[list[float], list[float]]:
+        if dense:
+            monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+        support = AdaptiveSupport(-1.0, 1.0, 51, encoding=encoding).double()
+        grads, uppers = [], []
+        for y in batches:
+            grads.append(support.support_loss_grad(y.double()).item())
+            support.update(y.double())
+            uppers.append(support.v_max.item())
+        monkeypatch.undo()
+        return grads, uppers
+
+    (sparse_grads, sparse_uppers), (dense_grads, dense_uppers) = run(False), run(True)
+    assert sparse_grads == pytest.approx(dense_grads, rel=1e-12, abs=1e-300)
+    assert sparse_uppers == pytest.approx(dense_uppers, rel=1e-12)
+    assert sparse_grads[-1] == 0.0 and min(sparse_grads) < 0.0 and sparse_uppers[-1] > 1.0
 
 
 def test_adaptive_step_descends_the_projection_error():

@@ -121,10 +121,23 @@ class Support(nn.Module):
         self.num_bins = num_bins
         self.encoding = encoding
         self.symlog = bool(symlog)
-        # float64 constants, cast where used, so that .double() keeps them exact
+        # float64 constants (exact under .double()), each with a float32 working copy so that
+        # the hot path casts nothing; see _constant
         unit = torch.linspace(0.0, 1.0, num_bins + 1, dtype=torch.float64)
-        self.register_buffer("_unit_edges", unit, persistent=False)
+        self._register_constant("_unit_edges", unit)
         self.register_buffer("num_skipped_updates", torch.zeros((), dtype=torch.long))
+
+    def _register_constant(self, name: str, value: Tensor) -> None:
+        self.register_buffer(name, value, persistent=False)
+        self.register_buffer(name + "_f32", value.float(), persistent=False)
+
+    def _constant(self, name: str, dtype: torch.dtype) -> Tensor:
+        """The constant ``name`` in ``dtype``, without a copy for float32 and float64."""
+        exact = getattr(self, name)
+        if exact.dtype == dtype:
+            return exact
+        work = getattr(self, name + "_f32")
+        return work if work.dtype == dtype else exact.to(dtype)
 
     # -- the interval -------------------------------------------------------------------------
     def _bounds(self) -> tuple[Tensor, Tensor]:
@@ -132,7 +145,7 @@ class Support(nn.Module):
         raise NotImplementedError
 
     def _edges(self, lower: Tensor, upper: Tensor) -> Tensor:
-        return lower + (upper - lower) * self._unit_edges.to(lower.dtype)
+        return lower + (upper - lower) * self._constant("_unit_edges", lower.dtype)
 
     def _sigma(self, lower: Tensor, upper: Tensor) -> Tensor:
         return self.sigma_ratio * (upper - lower) / self.num_bins
@@ -212,17 +225,21 @@ class Support(nn.Module):
         For the two-hot encoding, which has no Gaussian, it is 1 for targets outside the
         centres' range (they are clipped) and 0 inside.
         """
-        y = self._to_space(target)
         lower, upper = self._bounds()
+        return self._truncated_mass(self._to_space(target), lower.detach(), upper.detach())
+
+    def _truncated_mass(self, y: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
+        edges = self._edges(lower, upper)
         if self.encoding == "hl_gauss":
-            return F.truncated_mass(y, self._edges(lower, upper).detach(), self.sigma)
-        centres = self.centres
-        return ((y < centres[0]) | (y > centres[-1])).to(target.dtype)
+            return F.truncated_mass(y, edges, self._sigma(lower, upper))
+        centres = F.bin_centres(edges)
+        return ((y < centres[0]) | (y > centres[-1])).to(y.dtype)
 
     def out_of_range(self, target: Tensor) -> Tensor:
         """Boolean mask of the targets outside ``[v_min, v_max]``."""
         y = self._to_space(target)
-        return (y < self.v_min) | (y > self.v_max)
+        lower, upper = self._bounds()
+        return (y < lower) | (y > upper)
 
     def diagnostics(self, target: Tensor, probs: Tensor | None = None) -> dict[str, Tensor]:
         """Detached per-target diagnostics: ``v_min``, ``v_max`` (scalars), and the absolute
@@ -230,17 +247,19 @@ class Support(nn.Module):
         target. ``probs``, if given, must be ``encode(target)`` (it saves encoding twice)."""
         with torch.no_grad():
             target = target.detach()
+            lower, upper = (b.detach() for b in self._bounds())
             if probs is None:
-                error = self.projection_error(target)
+                error = self._projection_error(target, lower, upper)
             else:
-                represented = (probs.detach() * self.centres.to(probs.dtype)).sum(-1)
-                error = self._from_space(represented) - target
+                centres = F.bin_centres(self._edges(lower, upper)).to(probs.dtype)
+                error = self._from_space((probs.detach() * centres).sum(-1)) - target
+            y = self._to_space(target)
             return {
-                "v_min": self.v_min,
-                "v_max": self.v_max,
+                "v_min": lower,
+                "v_max": upper,
                 "projection_error": error.abs(),
-                "truncated_mass": self.truncated_mass(target),
-                "out_of_range": self.out_of_range(target).to(target.dtype),
+                "truncated_mass": self._truncated_mass(y, lower, upper),
+                "out_of_range": ((y < lower) | (y > upper)).to(target.dtype),
             }
 
     # -- adaptation ------------------------------------------------------------------------------
@@ -331,11 +350,13 @@ class FixedSupport(IntervalSupport):
     """
 
 
-class AdaptiveSupport(Support):
+class AdaptiveSupport(IntervalSupport):
     """AHL-Gaussian: an interval learned by minimising the projection error of the targets.
 
-    The support is ``[c - xi, c + xi]``. The half-width ``xi = exp(log_half_width)`` (positive
-    by construction) starts confined and takes one gradient step per critic update on the mean
+    The support is ``[c - xi, c + xi]``, stored as the ``lower`` and ``upper`` buffers like every
+    other interval (so decoding costs the same as on a fixed support). The half-width ``xi``
+    (``log_half_width = log xi`` is the parameter the update descends, positive by
+    construction) starts confined and takes one gradient step per critic update on the mean
     squared projection error of the batch's Bellman targets, ``mean_j eps(y_j)^2`` with
     ``eps(y) = E_{p(y)}[z] - y`` ("Adaptive HL-Gaussian", ICLR 2025 submission, section 4).
     Targets outside the support have a large ``eps`` whose gradient widens the interval; once
@@ -398,8 +419,7 @@ class AdaptiveSupport(Support):
         encoding: Encoding = "hl_gauss",
         symlog: bool = False,
     ) -> None:
-        v_min, v_max = _check_interval(v_min, v_max)
-        super().__init__(num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
+        super().__init__(v_min, v_max, num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
         if targets not in ("outside", "all"):
             raise ValueError(f"targets must be one of ('outside', 'all'), got {targets!r}")
         self.targets = targets
@@ -409,7 +429,6 @@ class AdaptiveSupport(Support):
         self.centre_momentum = _check_unit_interval(
             "centre_momentum", centre_momentum, low_open=True, high_open=False
         )
-        self.register_buffer("log_half_width", torch.tensor(math.log((v_max - v_min) / 2)))
         # constants of the closed-form gradient, in half-widths from the centre
         u = 2.0 * self._unit_edges - 1.0
         v = F.bin_centres(u)
@@ -419,26 +438,30 @@ class AdaptiveSupport(Support):
         d_v[:-1] -= v
         d_total = torch.zeros(num_bins + 1, dtype=torch.float64)
         d_total[0], d_total[-1] = -1.0, 1.0
-        self.register_buffer("_unit_centres", v, persistent=False)
-        self.register_buffer("_scaled_edges", k * u, persistent=False)
-        self.register_buffer("_value_and_total", torch.stack([v, torch.ones_like(v)], -1),
-                             persistent=False)
-        self.register_buffer("_d_value_and_total", torch.stack([d_v, d_total], -1),
-                             persistent=False)
-        self.register_buffer("centre", torch.tensor((v_max + v_min) / 2))
+        self._register_constant("_unit_centres", v)
+        self._register_constant("_scaled_edges", k * u)
+        self._register_constant("_value_and_total", torch.stack([v, torch.ones_like(v)], -1))
+        self._register_constant("_d_value_and_total", torch.stack([d_v, d_total], -1))
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
 
     def _bounds_of(self, log_half_width: Tensor) -> tuple[Tensor, Tensor]:
         half = log_half_width.exp()
         return self.centre - half, self.centre + half
 
-    def _bounds(self) -> tuple[Tensor, Tensor]:
-        return self._bounds_of(self.log_half_width)
+    @property
+    def centre(self) -> Tensor:
+        """Centre ``c`` of the support."""
+        return 0.5 * (self.lower + self.upper)
 
     @property
     def half_width(self) -> Tensor:
         """Half-width ``xi`` of the support."""
-        return self.log_half_width.exp().detach()
+        return 0.5 * (self.upper - self.lower)
+
+    @property
+    def log_half_width(self) -> Tensor:
+        """``log xi``, the parameter :meth:`update` descends."""
+        return self.half_width.log()
 
     def support_loss(self, target: Tensor, log_half_width: Tensor | None = None) -> Tensor:
         """Mean squared projection error of ``target`` in bin widths (with ``targets="outside"``,
@@ -466,49 +489,75 @@ class AdaptiveSupport(Support):
         ``p_i = M_i / Z`` with ``dM_i / dt = -(2 k / sqrt(pi)) (g_i - g_{i-1})``,
         ``g_j = exp(-z_j^2)``, ``z_j = k (u_j - t)``, ``k = m / (2 sqrt(2) sigma_ratio)``; a target
         clipped 8 sigmas outside has ``G' = 0``. The test suite checks this against autograd.
+
+        With ``targets="outside"`` on the CPU (where a host sync costs nothing) and outside
+        ``torch.compile``, only the targets outside are evaluated: the same sum, without the
+        work on the targets that add 0 (most of them once the interval covers the values).
         """
         m = self.num_bins
-        t = (target - self.centre) / self.log_half_width.exp()
-        v = self._unit_centres.to(t.dtype)
+        n = target.numel()
+        t = ((target - self.centre) / self.half_width).reshape(-1)
+        outer = 1.0 - 1.0 / m  # the outer centres, in half-widths
+        outside = None
+        if self.targets == "outside":
+            outside = t.abs() > outer
+            if t.device.type == "cpu" and not torch.compiler.is_compiling():
+                t, outside = t[outside], None
         if self.encoding == "hl_gauss":
             k = m / (2.0 * math.sqrt(2.0) * self.sigma_ratio)
             t_max = 1.0 + 2.0 * F._FAR_SIGMAS * self.sigma_ratio / m
-            z = (self._scaled_edges.to(t.dtype) - (k * t.clamp(-t_max, t_max)).unsqueeze(-1))
+            z = self._constant("_scaled_edges", t.dtype) - (k * t.clamp(-t_max, t_max)).unsqueeze(
+                -1
+            )
             z = z.clamp(-F._Z_MAX, F._Z_MAX)
             # [sum_i M_i v_i, Z] and [sum_i v_i (g_i - g_{i-1}), g_m - g_0] as two matmuls
-            mass_v, total = (F.gaussian_bin_mass(z) @ self._value_and_total.to(t.dtype)).unbind(-1)
+            mass_v, total = (
+                F.gaussian_bin_mass(z) @ self._constant("_value_and_total", t.dtype)
+            ).unbind(-1)
             value = mass_v / total
             g = torch.exp(-z * z)
-            d_mass_v, d_total = (g @ self._d_value_and_total.to(t.dtype)).unbind(-1)
+            d_mass_v, d_total = (g @ self._constant("_d_value_and_total", t.dtype)).unbind(-1)
             d_value = (-2.0 * k / math.sqrt(math.pi)) * (d_mass_v - value * d_total) / total
             d_value = torch.where(t.abs() < t_max, d_value, torch.zeros_like(d_value))
         else:
-            value = t.clamp(v[0], v[-1])
-            d_value = ((t > v[0]) & (t < v[-1])).to(t.dtype)
+            value = t.clamp(-outer, outer)
+            d_value = (t.abs() < outer).to(t.dtype)
         # eps / w = (G - t) m / 2 and (d eps / d log xi) / w = (G - t G') m / 2
         per_target = (value - t) * (value - t * d_value)
-        if self.targets == "outside":  # beyond the outer centres, at +-(1 - 1 / m)
-            outside = (t < v[0]) | (t > v[-1])
+        if outside is not None:
             per_target = torch.where(outside, per_target, torch.zeros_like(per_target))
-        return 0.5 * m * m * per_target.mean()
+        return (0.5 * m * m / max(n, 1)) * per_target.sum()
 
     def _update(self, target: Tensor, reward: Tensor | None, accept: Tensor) -> None:
         with torch.no_grad():
+            if (
+                self.targets == "outside"
+                and not self.track_centre
+                and target.device.type == "cpu"
+                and not torch.compiler.is_compiling()
+            ):
+                # eager CPU shortcut (a host sync is free there): with no target beyond the
+                # outer centres the gradient is exactly 0 and the interval stays where it is
+                outer = (1.0 - 1.0 / self.num_bins) * self.half_width
+                if not bool(((target - self.centre).abs() > outer).any()):
+                    self.num_updates.add_(accept.long())
+                    return
             grad = self.support_loss_grad(target)
             step = self.lr * grad.clamp(-self.max_grad, self.max_grad)
-            step = torch.where(accept & torch.isfinite(step), step, torch.zeros_like(step))
-            self.log_half_width.sub_(step)
+            accept = accept & torch.isfinite(step)
+            # a step of log xi is a relative step of xi
+            half = self.half_width * torch.exp(-step)
+            centre = self.centre
             if self.track_centre:
-                new_centre = torch.lerp(self.centre, target.mean(), self.centre_momentum)
-                self.centre.copy_(torch.where(accept, new_centre, self.centre))
+                centre = torch.lerp(centre, target.mean(), self.centre_momentum)
+            self._set_interval(centre - half, centre + half, accept)
             self.num_updates.add_(accept.long())
 
     def extra_repr(self) -> str:
         return (
-            f"v_min={self.v_min.item():.4g}, v_max={self.v_max.item():.4g}, lr={self.lr}, "
-            f"max_grad={self.max_grad}, targets={self.targets!r}, "
-            f"track_centre={self.track_centre}, "
-            + super().extra_repr()
+            super().extra_repr()
+            + f", lr={self.lr}, max_grad={self.max_grad}, targets={self.targets!r}, "
+            f"track_centre={self.track_centre}"
         )
 
 

@@ -1,0 +1,87 @@
+#!/usr/bin/env bash
+# The reproduction study of docs/results.md at CPU scale.
+#
+#   bash scripts/study.sh [q1|q2|q3|export|report|all ...]     (default: all)
+#
+# q1: SAC on HalfCheetah-v5 and Hopper-v5, AHL-Gaussian and HL-Gauss started at [-1, 1],
+#     [-10, 10] and [-1000, 1000], MSE and target-scaled (method 1); 3 seeds.
+# q2: DQN on MinAtar Breakout and SpaceInvaders: MSE, C51, HL-Gauss [-10, 10], AHL-Gaussian,
+#     target-scaled; 3 seeds.
+# q3: DQN on CartPole with training rewards multiplied by 1, 100 and 0.01 (env.reward_scale):
+#     MSE, HL-Gauss [-10, 10], AHL-Gaussian, target-scaled; 5 seeds.
+# export: copies every run's run.json and CSV scalars from study/ into docs/study/ (committed).
+# report: makes the plots and tables of docs/ from docs/study/ (the committed logs).
+#
+# Every run is a resumable recipe run under study/<question>/: relaunching this script after a
+# kill resumes the unfinished runs from their last checkpoint and skips the finished ones.
+# STUDY_JOBS (default 2) runs in parallel, one torch thread each.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+PY=.venv/bin/python
+export OMP_NUM_THREADS=1 RL_WARNINGS=${RL_WARNINGS:-False}
+JOBS=${STUDY_JOBS:-2}
+COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)
+
+q1() {
+  local budget=(
+    env=mujoco "env.name=HalfCheetah-v5,Hopper-v5" "seed=0,1,2"
+    env.budget.cpu.total_frames=10000 env.budget.cpu.init_random_frames=2000
+    env.budget.cpu.buffer_size=10000 env.budget.cpu.log_every=500
+    env.budget.cpu.eval_every=2000 env.budget.cpu.checkpoint_every=5000
+    logger.eval_episodes=2 "network.hidden=[128,128]" optim.batch_size=128
+    optim.updates_per_batch=25 hydra.sweep.dir=study/q1
+  )
+  for half in 1 10 1000; do
+    $PY recipes/sac.py "${COMMON[@]}" "${budget[@]}" "loss=ahl_gauss,hl_gauss" \
+      "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
+  done
+  $PY recipes/sac.py "${COMMON[@]}" "${budget[@]}" "loss=mse,target_scaled"
+}
+
+q2() {
+  $PY recipes/dqn.py "${COMMON[@]}" env=minatar "env.name=Breakout,SpaceInvaders" \
+    "loss=mse,c51,hl_gauss,ahl_gauss,target_scaled" "seed=0,1,2" \
+    env.budget.cpu.total_frames=20000 env.budget.cpu.init_random_frames=2000 \
+    env.budget.cpu.eps_decay_frames=10000 env.budget.cpu.buffer_size=20000 \
+    env.budget.cpu.log_every=1000 env.budget.cpu.eval_every=4000 \
+    env.budget.cpu.checkpoint_every=5000 hydra.sweep.dir=study/q2
+}
+
+q3() {
+  for scale in 1 100 0.01; do
+    $PY recipes/dqn.py "${COMMON[@]}" env=cartpole "env.reward_scale=$scale" "tag=_x$scale" \
+      "loss=mse,hl_gauss,ahl_gauss,target_scaled" "seed=0,1,2,3,4" \
+      env.budget.cpu.total_frames=12000 env.budget.cpu.eval_every=3000 \
+      env.budget.cpu.checkpoint_every=6000 hydra.sweep.dir=study/q3
+  done
+}
+
+export_logs() {
+  for q in q1 q2 q3; do
+    [ -d "study/$q" ] || continue
+    find "study/$q" -name run.json | while read -r info; do
+      run=$(dirname "$info")
+      dest="docs/study/${run#study/}"
+      mkdir -p "$dest/logs"
+      cp "$info" "$dest/"
+      rm -rf "$dest/logs/scalars"
+      cp -r "$run/logs/scalars" "$dest/logs/"
+    done
+  done
+}
+
+report() {
+  $PY recipes/study_report.py docs/study --out docs
+}
+
+steps=("$@")
+[ ${#steps[@]} -eq 0 ] && steps=(q3 q1 q2 export report)
+[ "${steps[*]}" = all ] && steps=(q3 q1 q2 export report)
+for step in "${steps[@]}"; do
+  case "$step" in
+    q1|q2|q3|report) "$step" ;;
+    export) export_logs ;;
+    *) echo "unknown step '$step': expected q1, q2, q3, export, report or all" >&2; exit 2 ;;
+  esac
+done
