@@ -298,3 +298,17 @@ BAD_ARGUMENTS = [
 def test_bad_arguments_raise_value_error_naming_them(cls, kwargs, message):
     with pytest.raises(ValueError, match=message):
         cls(**kwargs)
+
+
+def test_adaptive_loads_checkpoints_of_the_log_half_width_layout():
+    """torchrl_ahl 0.1.0 stored (log_half_width, centre); such checkpoints still load."""
+    state = {
+        "log_half_width": torch.tensor(math.log(40.0)),
+        "centre": torch.tensor(2.0),
+        "num_updates": torch.tensor(7),
+        "num_skipped_updates": torch.tensor(0),
+    }
+    support = AdaptiveSupport(-1.0, 1.0, 51)
+    support.load_state_dict(state)
+    assert (support.v_min.item(), support.v_max.item()) == (-38.0, 42.0)
+    assert support.num_updates.item() == 7

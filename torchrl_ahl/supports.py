@@ -448,6 +448,15 @@ class AdaptiveSupport(IntervalSupport):
         half = log_half_width.exp()
         return self.centre - half, self.centre + half
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # checkpoints of torchrl_ahl 0.1.0 stored (log_half_width, centre) instead of the interval
+        if prefix + "log_half_width" in state_dict and prefix + "lower" not in state_dict:
+            half = state_dict.pop(prefix + "log_half_width").exp()
+            centre = state_dict.pop(prefix + "centre")
+            state_dict[prefix + "lower"] = centre - half
+            state_dict[prefix + "upper"] = centre + half
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     @property
     def centre(self) -> Tensor:
         """Centre ``c`` of the support."""
