@@ -8,6 +8,11 @@ DQN: Nature CNN on 4x84x84 frames, 6 actions, batch 32. The methods are timed in
 rounds (each round times every method once, in a fresh random order), so that a slow spell of
 a shared machine hits every method alike; the ratios are of the per-method medians, and of the
 minima (the least disturbed rounds). Subnormal floats are flushed to zero, as in the recipes.
+
+Methods: ``mse`` (TorchRL's own loss), ``hl_gauss`` (FixedSupport [-10, 10]), ``ahl_gauss``
+(AdaptiveSupport started at HL-Gauss's [-10, 10]: the same encoding work, so the ratio is the
+cost of adapting) and ``ahl_pm1`` (AdaptiveSupport started at [-1, 1], whose interval grows
+during the whole benchmark because most targets stay outside it: the worst case).
 """
 
 from __future__ import annotations
@@ -56,7 +61,9 @@ def _continuous_batch(batch: int) -> TensorDict:
 def _support(method: str, bins: int):
     if method == "hl_gauss":
         return FixedSupport(-10.0, 10.0, bins)
-    return AdaptiveSupport(-1.0, 1.0, bins)
+    if method == "ahl_gauss":  # HL-Gauss's interval, adapted: the cost of the adaptation alone
+        return AdaptiveSupport(-10.0, 10.0, bins)
+    return AdaptiveSupport(-1.0, 1.0, bins)  # ahl_pm1: started confined, growing all along
 
 
 def _critic(method: str, bins: int, support):
@@ -207,7 +214,7 @@ def make_dqn(method: str, bins: int):
 
 
 ALGOS = {"sac": make_sac, "td3": make_td3, "dqn": make_dqn}
-METHODS = ("mse", "hl_gauss", "ahl_gauss")
+METHODS = ("mse", "hl_gauss", "ahl_gauss", "ahl_pm1")
 
 
 def time_algo(name: str, bins: int, repeats: int, steps: int) -> dict[str, float]:
@@ -250,7 +257,7 @@ def main() -> None:
     print(
         f"{'algo':5} {'bins':>4} {'stat':6} "
         + " ".join(f"{m:>10}" for m in METHODS)
-        + f" {'ahl/hl_gauss':>13} {'ahl/mse':>8} {'hl_gauss/mse':>13}"
+        + f" {'ahl/hl_gauss':>13} {'ahl_pm1/hl':>11} {'ahl/mse':>8} {'hl_gauss/mse':>13}"
     )
     for name in args.algos:
         bins = args.dqn_bins if name == "dqn" else args.bins
@@ -260,7 +267,8 @@ def main() -> None:
             print(
                 f"{name:5} {bins:>4} {stat:6} "
                 + " ".join(f"{v[m]:10.2f}" for m in METHODS)
-                + f" {v['ahl_gauss'] / v['hl_gauss']:13.3f} {v['ahl_gauss'] / v['mse']:8.3f}"
+                + f" {v['ahl_gauss'] / v['hl_gauss']:13.3f} {v['ahl_pm1'] / v['hl_gauss']:11.3f}"
+                f" {v['ahl_gauss'] / v['mse']:8.3f}"
                 f" {v['hl_gauss'] / v['mse']:13.3f}",
                 flush=True,
             )

@@ -59,7 +59,7 @@ from torchrl.modules import MLP, ConvNet
 from torchrl.record.loggers import Logger, get_logger
 from tqdm import tqdm
 
-from torchrl_ahl import DIAGNOSTIC_KEYS, Support
+from torchrl_ahl import DIAGNOSTIC_KEYS, TARGET_KEYS, Support
 
 # -- configuration checks ---------------------------------------------------------------------
 
@@ -313,7 +313,10 @@ def loss_metrics(loss_td: TensorDictBase) -> dict[str, float]:
         if (
             isinstance(value, torch.Tensor)
             and value.numel() == 1
-            and (key.startswith("loss") or key in DIAGNOSTIC_KEYS or key in ("alpha", "entropy"))
+            and (
+                key.startswith("loss")
+                or key in (*DIAGNOSTIC_KEYS, *TARGET_KEYS, "alpha", "entropy")
+            )
         ):
             out[f"train/{key}"] = value.detach().float().item()
     return out

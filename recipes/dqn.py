@@ -6,8 +6,9 @@ and Atari.
     .venv/bin/python recipes/dqn.py env=atari env.name=Pong preset=paper device=cuda
     .venv/bin/python recipes/dqn.py -m seed=0,1,2 loss=mse,hl_gauss,ahl_gauss,c51
 
-Losses (``loss=``): mse (TorchRL's DQNLoss), hl_gauss, ahl_gauss, two_hot, target_scaled,
-reward_range, reward_norm, running_stats, c51 (TorchRL's DistributionalDQNLoss).
+Losses (``loss=``): mse (TorchRL's DQNLoss, as MSEDQNLoss), hl_gauss, ahl_gauss, two_hot,
+target_scaled, reward_range, reward_norm, running_stats, c51 (TorchRL's DistributionalDQNLoss,
+as C51DQNLoss).
 """
 
 from __future__ import annotations
@@ -20,9 +21,9 @@ from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.envs import EndOfLifeTransform, EnvBase
 from torchrl.modules import DistributionalQValueActor, EGreedyModule, QValueActor
-from torchrl.objectives import DistributionalDQNLoss, DQNLoss, HardUpdate
+from torchrl.objectives import HardUpdate
 
-from torchrl_ahl import AHLGaussianDQNLoss, CategoricalQValueActor
+from torchrl_ahl import AHLGaussianDQNLoss, C51DQNLoss, CategoricalQValueActor, MSEDQNLoss
 
 
 def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> common.Agent:
@@ -33,7 +34,7 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> common.Agent:
     name = cfg.loss.name
     if name == "mse":
         actor = QValueActor(common.q_network(cfg, env, num_actions), spec=spec, in_keys=[obs_key])
-        loss = DQNLoss(
+        loss = MSEDQNLoss(
             actor,
             action_space=spec,
             loss_function=cfg.loss.loss_function,
@@ -51,7 +52,7 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> common.Agent:
             spec=spec,
             in_keys=[obs_key],
         )
-        loss = DistributionalDQNLoss(actor, gamma=cfg.optim.gamma, delay_value=True)
+        loss = C51DQNLoss(actor, gamma=cfg.optim.gamma, delay_value=True)
     else:
         actor = CategoricalQValueActor(
             common.q_network(cfg, env, num_actions * support.num_bins),

@@ -6,8 +6,8 @@ DMControl and Pendulum.
     .venv/bin/python recipes/sac.py env=dmc env.domain=fish env.task=swim preset=paper
     .venv/bin/python recipes/sac.py -m seed=0,1,2 loss=mse,hl_gauss,ahl_gauss
 
-Losses (``loss=``): mse (TorchRL's SACLoss), hl_gauss, ahl_gauss, two_hot, target_scaled,
-reward_range, reward_norm, running_stats.
+Losses (``loss=``): mse (TorchRL's SACLoss, as MSESACLoss), hl_gauss, ahl_gauss, two_hot,
+target_scaled, reward_range, reward_norm, running_stats.
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives import SoftUpdate
 
-from torchrl_ahl import AHLGaussianSACLoss, CategoricalQValueCritic
+from torchrl_ahl import AHLGaussianSACLoss, CategoricalQValueCritic, MSESACLoss
 
 
 def make_critic(cfg: DictConfig, env: EnvBase, support) -> nn.Module:
@@ -68,7 +68,7 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> common.Agent:
         num_qvalue_nets=cfg.sac.num_qvalue_nets, alpha_init=cfg.sac.alpha_init, action_spec=spec
     )
     if support is None:
-        loss = SACLoss(actor, critic, loss_function=cfg.loss.loss_function, **kwargs)
+        loss = MSESACLoss(actor, critic, loss_function=cfg.loss.loss_function, **kwargs)
     else:
         loss = AHLGaussianSACLoss(actor, critic, support=support, **kwargs)
     loss.to(device)

@@ -5,9 +5,9 @@ DMControl and Pendulum.
     .venv/bin/python recipes/td3.py env=mujoco env.name=Walker2d-v5 loss=mse
     .venv/bin/python recipes/td3.py -m seed=0,1,2 loss=mse,hl_gauss,ahl_gauss
 
-Losses (``loss=``): mse (TorchRL's TD3Loss), hl_gauss, ahl_gauss, two_hot, target_scaled,
-reward_range, reward_norm, running_stats. The actor and the target networks are updated every
-``td3.policy_delay`` critic updates (Fujimoto et al. 2018).
+Losses (``loss=``): mse (TorchRL's TD3Loss, as MSETD3Loss), hl_gauss, ahl_gauss, two_hot,
+target_scaled, reward_range, reward_norm, running_stats. The actor and the target networks are
+updated every ``td3.policy_delay`` critic updates (Fujimoto et al. 2018).
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, Actor, AdditiveGaussianModule
-from torchrl.objectives import SoftUpdate, TD3Loss
+from torchrl.objectives import SoftUpdate
 
-from torchrl_ahl import AHLGaussianTD3Loss
+from torchrl_ahl import AHLGaussianTD3Loss, MSETD3Loss
 
 
 def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> common.Agent:
@@ -47,7 +47,7 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> common.Agent:
         noise_clip=cfg.td3.noise_clip,
     )
     if support is None:
-        loss = TD3Loss(actor, critic, loss_function=cfg.loss.loss_function, **kwargs)
+        loss = MSETD3Loss(actor, critic, loss_function=cfg.loss.loss_function, **kwargs)
     else:
         loss = AHLGaussianTD3Loss(actor, critic, support=support, **kwargs)
     loss.to(device)

@@ -6,15 +6,16 @@ import copy
 
 import pytest
 import torch
+from nets import sac_actor
 from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import TensorDictModule
 from torchrl.data import (
     Bounded,
     LazyTensorStorage,
     OneHot,
     TensorDictPrioritizedReplayBuffer,
 )
-from torchrl.modules import MLP, Actor, ProbabilisticActor, TanhNormal
+from torchrl.modules import MLP, Actor
 from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 
 from torchrl_ahl import (
@@ -69,17 +70,7 @@ def _critic(support, out_features=None, logits_key="state_action_value_logits"):
 
 def _sac(support, **kwargs):
     torch.manual_seed(0)
-    spec = Bounded(-1.0, 1.0, (ACT,))
-    module = TensorDictModule(
-        torch.nn.Sequential(
-            MLP(in_features=OBS, out_features=2 * ACT, num_cells=[16]), NormalParamExtractor()
-        ),
-        in_keys=["observation"],
-        out_keys=["loc", "scale"],
-    )
-    actor = ProbabilisticActor(
-        module, in_keys=["loc", "scale"], distribution_class=TanhNormal, spec=spec
-    )
+    actor, spec = sac_actor(OBS, ACT)
     kwargs.setdefault("critic", _critic(support))
     critic = kwargs.pop("critic")
     return AHLGaussianSACLoss(actor, critic, support=support, action_spec=spec, **kwargs)
@@ -146,6 +137,8 @@ def test_diagnostics_match_the_support_on_the_targets(algo):
     torch.testing.assert_close(out["truncated_mass"], diag["truncated_mass"].mean())
     torch.testing.assert_close(out["projection_error"], diag["projection_error"].mean())
     assert 0 < out["out_of_range_fraction"] < 1  # rewards of scale 3 on [-1, 1]
+    torch.testing.assert_close(out["target_min"], target.min())
+    torch.testing.assert_close(out["target_max"], target.max())
 
 
 @pytest.mark.parametrize("algo", sorted(LOSSES))

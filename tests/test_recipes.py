@@ -71,7 +71,11 @@ def test_every_loss_trains_and_logs(algo, loss, tmp_path):
     assert {"eval/return", "time/fps", "time/updates_per_second"} <= logged
     critic_loss = "train/loss" if algo == "dqn" else "train/loss_qvalue"
     assert critic_loss in logged
-    if loss not in ("mse", "c51"):
+    # every method logs the range of its Bellman targets; all but MSE (which has no support)
+    # log the support diagnostics too
+    for key in ("target_min", "target_max"):
+        assert f"train/{key}" in logged, key
+    if loss != "mse":
         for key in (
             "v_min",
             "v_max",

@@ -15,7 +15,9 @@ from torchrl_ahl.estimators import (
     SupportTD0Estimator,
     SupportTD1Estimator,
     SupportTDLambdaEstimator,
+    TargetRecorderMixin,
     attach_support,
+    record_targets,
 )
 from torchrl_ahl.functional import (
     bin_centres,
@@ -35,9 +37,14 @@ from torchrl_ahl.modules import (
 )
 from torchrl_ahl.objectives import (
     DIAGNOSTIC_KEYS,
+    TARGET_KEYS,
     AHLGaussianDQNLoss,
     AHLGaussianSACLoss,
     AHLGaussianTD3Loss,
+    C51DQNLoss,
+    MSEDQNLoss,
+    MSESACLoss,
+    MSETD3Loss,
 )
 from torchrl_ahl.supports import (
     AdaptiveSupport,
@@ -54,9 +61,14 @@ __version__ = "0.1.0"
 
 __all__ = [
     "DIAGNOSTIC_KEYS",
+    "TARGET_KEYS",
     "AHLGaussianDQNLoss",
     "AHLGaussianSACLoss",
     "AHLGaussianTD3Loss",
+    "C51DQNLoss",
+    "MSEDQNLoss",
+    "MSESACLoss",
+    "MSETD3Loss",
     "BinsView",
     "CategoricalQValueActor",
     "CategoricalQValueCritic",
@@ -65,7 +77,9 @@ __all__ = [
     "SupportTD0Estimator",
     "SupportTD1Estimator",
     "SupportTDLambdaEstimator",
+    "TargetRecorderMixin",
     "attach_support",
+    "record_targets",
     "AdaptiveSupport",
     "FixedSupport",
     "IntervalSupport",

@@ -28,6 +28,8 @@ from torchrl.objectives.value import (
 from torchrl_ahl.supports import Support
 
 __all__ = [
+    "TargetRecorderMixin",
+    "record_targets",
     "SupportTargetMixin",
     "SupportTD0Estimator",
     "SupportTD1Estimator",
@@ -61,20 +63,60 @@ class SupportTargetMixin:
         return target
 
 
-_CLASSES: dict[type, type] = {}
+_CLASSES: dict[tuple[type, type], type] = {}
+
+
+class TargetRecorderMixin:
+    """Keeps the last batch of Bellman targets, detached, as ``last_target``.
+
+    Used by the baselines (:class:`~torchrl_ahl.MSEDQNLoss` and friends) to report the range of
+    their targets like the categorical losses do; it changes nothing else.
+    """
+
+    @property
+    def last_target(self) -> Tensor | None:
+        """The targets of the last ``value_estimate`` call (``None`` before the first)."""
+        return self.__dict__.get("_last_target")
+
+    def value_estimate(self, tensordict: TensorDictBase, *args, **kwargs) -> Tensor:
+        target = super().value_estimate(tensordict, *args, **kwargs)
+        self.__dict__["_last_target"] = target.detach()
+        return target
+
+
+def record_targets(estimator: ValueEstimatorBase) -> ValueEstimatorBase:
+    """Make ``estimator`` (any TorchRL value estimator) keep its last targets as
+    ``last_target``; its class becomes a subclass that adds only that."""
+    if not isinstance(estimator, ValueEstimatorBase):
+        raise TypeError(
+            f"estimator must be a TorchRL ValueEstimatorBase, got {type(estimator).__name__}"
+        )
+    estimator.__class__ = _mixed_class(
+        TargetRecorderMixin, type(estimator), "Recording", "that keeps its last Bellman targets."
+    )
+    return estimator
+
+
+def _mixed_class(mixin: type, cls: type, prefix: str, what: str) -> type:
+    """``class <prefix><cls>(mixin, cls)``, made once and registered in this module by name
+    (so that estimators pickle)."""
+    if issubclass(cls, mixin):
+        return cls
+    key = (mixin, cls)
+    if key not in _CLASSES:
+        name = f"{prefix}{cls.__name__}"
+        new = type(name, (mixin, cls), {"__module__": __name__})
+        new.__doc__ = f"{cls.__name__} {what}"
+        setattr(sys.modules[__name__], name, new)
+        _CLASSES[key] = new
+    return _CLASSES[key]
 
 
 def support_estimator_class(cls: type[ValueEstimatorBase]) -> type:
     """The subclass of TorchRL estimator ``cls`` that hands its targets to a support."""
-    if issubclass(cls, SupportTargetMixin):
-        return cls
-    if cls not in _CLASSES:
-        name = f"Support{cls.__name__}"
-        new = type(name, (SupportTargetMixin, cls), {"__module__": __name__})
-        new.__doc__ = f"{cls.__name__} that hands its Bellman targets to a support."
-        setattr(sys.modules[__name__], name, new)  # picklable by name
-        _CLASSES[cls] = new
-    return _CLASSES[cls]
+    return _mixed_class(
+        SupportTargetMixin, cls, "Support", "that hands its Bellman targets to a support."
+    )
 
 
 def attach_support(estimator: ValueEstimatorBase, support: Support) -> ValueEstimatorBase:

@@ -35,21 +35,48 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.envs.utils import step_mdp
-from torchrl.objectives import DQNLoss, SACLoss, TD3Loss
+from torchrl.objectives import DistributionalDQNLoss, DQNLoss, SACLoss, TD3Loss
 from torchrl.objectives.utils import _select_action_value
 
-from torchrl_ahl.estimators import attach_support
+from torchrl_ahl.estimators import TargetRecorderMixin, attach_support, record_targets
 from torchrl_ahl.modules import find_support
 from torchrl_ahl.supports import Support
 
 __all__ = [
     "DIAGNOSTIC_KEYS",
+    "TARGET_KEYS",
     "AHLGaussianDQNLoss",
     "AHLGaussianSACLoss",
     "AHLGaussianTD3Loss",
+    "C51DQNLoss",
+    "MSEDQNLoss",
+    "MSESACLoss",
+    "MSETD3Loss",
 ]
 
 DIAGNOSTIC_KEYS = ("v_min", "v_max", "projection_error", "truncated_mass", "out_of_range_fraction")
+"""The support diagnostics every categorical loss (and C51) returns beside its loss terms."""
+TARGET_KEYS = ("target_min", "target_max")
+"""The range of the batch's Bellman targets, returned by every loss of this package (MSE too)."""
+
+
+def _scalar_diagnostics(
+    values: dict[str, Tensor], per_sample: dict[str, Tensor], shape: torch.Size, reduction: str
+) -> dict[str, Tensor]:
+    """Batch-level ``values`` and per-sample ``per_sample`` diagnostics, shaped like the loss:
+    per sample (scalars broadcast) with ``reduction="none"``, else scalars (means)."""
+    if reduction == "none":
+        out = {k: v.expand(shape) for k, v in values.items()}
+        out.update(per_sample)
+        return out
+    out = dict(values)
+    out.update({k: v.mean() for k, v in per_sample.items()})
+    return out
+
+
+def _target_range(target: Tensor) -> dict[str, Tensor]:
+    target = target.detach()
+    return {"target_min": target.min(), "target_max": target.max()}
 
 
 def _select_action_logits(action_space: str, action: Tensor, logits: Tensor) -> Tensor:
@@ -112,19 +139,13 @@ class _CategoricalCriticMixin:
 
     def _diagnostics(self, target: Tensor, probs: Tensor) -> dict[str, Tensor]:
         diag = self.support.diagnostics(target, probs)
-        out = {"v_min": diag["v_min"], "v_max": diag["v_max"]}
+        values = {"v_min": diag["v_min"], "v_max": diag["v_max"], **_target_range(target)}
         per_target = {
             "projection_error": diag["projection_error"],
             "truncated_mass": diag["truncated_mass"],
             "out_of_range_fraction": diag["out_of_range"],
         }
-        if self.reduction == "none":
-            shape = target.shape
-            out = {k: v.expand(shape) for k, v in out.items()}
-            out.update(per_target)
-        else:
-            out.update({k: v.mean() for k, v in per_target.items()})
-        return out
+        return _scalar_diagnostics(values, per_target, target.shape, self.reduction)
 
 
 class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNLoss):
@@ -153,7 +174,7 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNLoss):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    out_keys = ["loss", *DIAGNOSTIC_KEYS]
+    out_keys = ["loss", *DIAGNOSTIC_KEYS, *TARGET_KEYS]
 
     def __init__(
         self,
@@ -275,7 +296,7 @@ class AHLGaussianSACLoss(_CategoricalCriticMixin, SACLoss):
     def out_keys(self):
         if self._out_keys is None:
             keys = ["loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"]
-            self._out_keys = [*keys, *DIAGNOSTIC_KEYS]
+            self._out_keys = [*keys, *DIAGNOSTIC_KEYS, *TARGET_KEYS]
         return self._out_keys
 
     @out_keys.setter
@@ -332,7 +353,7 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    out_keys = [*TD3Loss.out_keys, *DIAGNOSTIC_KEYS]
+    out_keys = [*TD3Loss.out_keys, *DIAGNOSTIC_KEYS, *TARGET_KEYS]
 
     def __init__(
         self,
@@ -403,3 +424,164 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
             "target_qvalue_network_params",
         )
         return loss_qval, metadata
+
+
+class _TargetRangeMixin:
+    """TorchRL's own loss, unchanged, plus the range of its Bellman targets in the output."""
+
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        """TorchRL's ``make_value_estimator``; the estimator then keeps its last targets."""
+        super().make_value_estimator(value_type, **hyperparams)
+        record_targets(self._value_estimator)
+        return self
+
+    @property
+    def value_estimator(self):
+        estimator = super().value_estimator
+        if not isinstance(estimator, TargetRecorderMixin):
+            record_targets(estimator)
+        return estimator
+
+    @value_estimator.setter
+    def value_estimator(self, value) -> None:
+        self._value_estimator = value
+
+    def _with_target_range(self, td_out: TensorDictBase) -> TensorDictBase:
+        target = self.value_estimator.__dict__.pop("_last_target", None)
+        if target is None:
+            raise RuntimeError(f"{type(self).__name__}: the value estimator computed no target")
+        target = target.squeeze(-1) if target.ndim > 1 else target
+        if self.reduction == "none":
+            target = target.reshape(-1)
+        td_out.update(_scalar_diagnostics(_target_range(target), {}, target.shape, self.reduction))
+        return td_out
+
+
+class MSEDQNLoss(_TargetRangeMixin, DQNLoss):
+    """TorchRL's :class:`~torchrl.objectives.DQNLoss` (the MSE baseline, ``loss_function="l2"``
+    by default), returning also ``target_min`` and ``target_max``: the range of the batch's
+    Bellman targets, which the categorical losses report too. Same arguments as ``DQNLoss``."""
+
+    out_keys = ["loss", *TARGET_KEYS]
+
+    def __init__(self, value_network: nn.Module, *, loss_function: str = "l2", **kwargs) -> None:
+        super().__init__(value_network, loss_function=loss_function, **kwargs)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``DQNLoss.forward`` plus the target range."""
+        return self._with_target_range(super().forward(tensordict))
+
+
+class MSESACLoss(_TargetRangeMixin, SACLoss):
+    """TorchRL's :class:`~torchrl.objectives.SACLoss` (SAC v2, ``loss_function="l2"`` by
+    default), returning also ``target_min`` and ``target_max``. Same arguments as ``SACLoss``."""
+
+    def __init__(self, actor_network: nn.Module, qvalue_network: nn.Module, **kwargs) -> None:
+        kwargs.setdefault("loss_function", "l2")
+        super().__init__(actor_network, qvalue_network, **kwargs)
+
+    @property
+    def out_keys(self):
+        if self._out_keys is None:
+            keys = ["loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"]
+            self._out_keys = [*keys, *TARGET_KEYS]
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values):
+        self._out_keys = values
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """``SACLoss.forward`` plus the target range."""
+        return self._with_target_range(super().forward(tensordict))
+
+
+class MSETD3Loss(_TargetRangeMixin, TD3Loss):
+    """TorchRL's :class:`~torchrl.objectives.TD3Loss` (``loss_function="l2"`` by default),
+    returning also ``target_min`` and ``target_max``. Same arguments as ``TD3Loss``."""
+
+    out_keys = [*TD3Loss.out_keys, *TARGET_KEYS]
+
+    def __init__(self, actor_network: nn.Module, qvalue_network: nn.Module, **kwargs) -> None:
+        kwargs.setdefault("loss_function", "l2")
+        super().__init__(actor_network, qvalue_network, **kwargs)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """``TD3Loss.forward`` plus the target range."""
+        return self._with_target_range(super().forward(tensordict))
+
+
+class C51DQNLoss(DistributionalDQNLoss):
+    """TorchRL's :class:`~torchrl.objectives.DistributionalDQNLoss` (C51, Bellemare et al.
+    2017), returning also the support diagnostics of the categorical losses.
+
+    The loss is TorchRL's, computed by TorchRL's code. The diagnostics use the quantities that
+    code computes (the online network's next action and the target network's next-state atom
+    probabilities ``p_j``, captured as the value network returns them), for the atoms ``z_j``
+    on ``[v_min, v_max]`` and the Bellman-updated atoms ``Tz_j = r + gamma^n (1 - d) z_j``:
+
+    - the target ``y = sum_j p_j Tz_j`` (reported as ``target_min`` / ``target_max``);
+    - ``projection_error``: ``|sum_j p_j clip(Tz_j) - y|``; the projection onto the atoms keeps
+      the mean of the clipped atoms, so this is exactly how far the projected target's mean is
+      from ``y``;
+    - ``truncated_mass``: ``sum_j p_j [Tz_j outside [v_min, v_max]]``, the mass clipping moves;
+    - ``out_of_range_fraction``: targets ``y`` outside ``[v_min, v_max]``.
+
+    Same arguments as ``DistributionalDQNLoss``.
+    """
+
+    out_keys = ["loss", *DIAGNOSTIC_KEYS, *TARGET_KEYS]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``DistributionalDQNLoss.forward`` plus the diagnostics."""
+        calls: list[tuple[Tensor, Tensor]] = []
+
+        def capture(module, args, output):
+            keys = self.tensor_keys
+            calls.append((output.get(keys.action), output.get(keys.action_value)))
+
+        handle = self.value_network.register_forward_hook(capture)
+        try:
+            td_out = super().forward(tensordict)
+        finally:
+            handle.remove()
+        if len(calls) != 3:
+            raise RuntimeError(
+                "C51DQNLoss expects DistributionalDQNLoss.forward to call the value network three "
+                f"times (online now, online next, target next), it called it {len(calls)} times: "
+                "this TorchRL version computes its target differently"
+            )
+        td_out.update(self._diagnostics(tensordict, next_action=calls[1][0], log_p=calls[2][1]))
+        return td_out
+
+    @torch.no_grad()
+    def _diagnostics(
+        self, tensordict: TensorDictBase, next_action: Tensor, log_p: Tensor
+    ) -> dict[str, Tensor]:
+        atoms = self.value_network_params["support"].detach()
+        batch = tensordict.shape[0]
+        if self.action_space == "categorical":
+            index = next_action.reshape(batch)
+        else:
+            index = next_action.argmax(-1).reshape(batch)
+        p = log_p.exp()[torch.arange(batch, device=log_p.device), :, index]  # (batch, atoms)
+        reward = tensordict.get(("next", self.tensor_keys.reward)).reshape(batch, 1)
+        done = tensordict.get(("next", self.tensor_keys.done))
+        terminated = tensordict.get(("next", self.tensor_keys.terminated), default=done)
+        not_terminal = 1.0 - terminated.reshape(batch, 1).to(reward.dtype)
+        steps = tensordict.get(self.tensor_keys.steps_to_next_obs, None)
+        discount = self.gamma if steps is None else self.gamma ** steps.reshape(batch, 1)
+        tz = reward + not_terminal * discount * atoms
+        v_min, v_max = atoms.min(), atoms.max()
+        target = (p * tz).sum(-1)
+        clipped = (p * tz.clamp(v_min, v_max)).sum(-1)
+        per_sample = {
+            "projection_error": (clipped - target).abs(),
+            "truncated_mass": (p * ((tz < v_min) | (tz > v_max)).to(p.dtype)).sum(-1),
+            "out_of_range_fraction": ((target < v_min) | (target > v_max)).to(p.dtype),
+        }
+        values = {"v_min": v_min, "v_max": v_max, **_target_range(target)}
+        return _scalar_diagnostics(values, per_sample, target.shape, self.reduction)

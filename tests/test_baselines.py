@@ -1,0 +1,233 @@
+"""The baselines (TorchRL's own MSE and C51 losses) and the diagnostics they report."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from nets import sac_actor
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import Bounded, OneHot
+from torchrl.modules import (
+    MLP,
+    Actor,
+    DistributionalQValueActor,
+    QValueActor,
+)
+from torchrl.objectives import DistributionalDQNLoss, DQNLoss, SACLoss, TD3Loss
+
+from torchrl_ahl import (
+    DIAGNOSTIC_KEYS,
+    TARGET_KEYS,
+    C51DQNLoss,
+    MSEDQNLoss,
+    MSESACLoss,
+    MSETD3Loss,
+)
+
+B, OBS, ACT, N_ACTIONS, ATOMS = 16, 5, 3, 4, 51
+GAMMA = 0.99
+
+
+def _data(discrete: bool, reward: torch.Tensor | None = None, seed: int = 0) -> TensorDict:
+    gen = torch.Generator().manual_seed(seed)
+    if discrete:
+        action = torch.nn.functional.one_hot(
+            torch.randint(N_ACTIONS, (B,), generator=gen), N_ACTIONS
+        )
+    else:
+        action = torch.rand(B, ACT, generator=gen) * 2 - 1
+    if reward is None:
+        reward = torch.randn(B, 1, generator=gen) * 3
+    return TensorDict(
+        {
+            "observation": torch.randn(B, OBS, generator=gen),
+            "action": action,
+            "next": {
+                "observation": torch.randn(B, OBS, generator=gen),
+                "reward": reward,
+                "done": torch.zeros(B, 1, dtype=torch.bool),
+                "terminated": torch.arange(B).reshape(B, 1) % 4 == 0,
+            },
+        },
+        [B],
+    )
+
+
+# -- MSE ------------------------------------------------------------------------------------------
+
+
+def _dqn_actor():
+    torch.manual_seed(0)
+    return QValueActor(
+        MLP(in_features=OBS, out_features=N_ACTIONS, num_cells=[16]), spec=OneHot(N_ACTIONS)
+    )
+
+
+def test_mse_dqn_is_dqnloss_plus_the_hand_computed_target_range():
+    ours = MSEDQNLoss(_dqn_actor(), action_space="one_hot", delay_value=True)
+    theirs = DQNLoss(_dqn_actor(), action_space="one_hot", delay_value=True, loss_function="l2")
+    ours.make_value_estimator(gamma=GAMMA)
+    theirs.make_value_estimator(gamma=GAMMA)
+    data = _data(discrete=True)
+    out, ref = ours(data.clone()), theirs(data.clone())
+    torch.testing.assert_close(out["loss"], ref["loss"])
+    # r + gamma (1 - terminated) max_a Q_target(s', a), by hand
+    with ours.target_value_network_params.to_module(ours.value_network):
+        next_q = ours.value_network(data["next"].clone())["action_value"].max(-1).values
+    not_terminal = (~data["next", "terminated"].squeeze(-1)).float()
+    target = data["next", "reward"].squeeze(-1) + GAMMA * not_terminal * next_q
+    torch.testing.assert_close(out["target_min"], target.min())
+    torch.testing.assert_close(out["target_max"], target.max())
+    assert not out["target_max"].requires_grad
+
+
+def _sac_parts():
+    torch.manual_seed(0)
+    actor, spec = sac_actor(OBS, ACT)
+    critic = TensorDictModule(
+        MLP(in_features=OBS + ACT, out_features=1, num_cells=[16]),
+        in_keys=["observation", "action"],
+        out_keys=["state_action_value"],
+    )
+    return actor, critic, spec
+
+
+def test_mse_sac_is_sacloss_plus_the_range_of_its_own_targets(monkeypatch):
+    seen = []
+    compute = SACLoss._compute_target_v2
+
+    def spy(self, tensordict):
+        target = compute(self, tensordict)
+        seen.append(target.detach().clone())
+        return target
+
+    monkeypatch.setattr(SACLoss, "_compute_target_v2", spy)
+    actor, critic, spec = _sac_parts()
+    ours = MSESACLoss(actor, critic, action_spec=spec)
+    actor, critic, spec = _sac_parts()
+    theirs = SACLoss(actor, critic, action_spec=spec, loss_function="l2")
+    data = _data(discrete=False)
+    torch.manual_seed(1)
+    out = ours(data.clone())
+    torch.manual_seed(1)
+    ref = theirs(data.clone())
+    for key in ref.keys():
+        torch.testing.assert_close(out[key], ref[key])
+    assert len(seen) == 2
+    torch.testing.assert_close(seen[0], seen[1])
+    torch.testing.assert_close(out["target_min"], seen[0].min())
+    torch.testing.assert_close(out["target_max"], seen[0].max())
+
+
+def test_mse_td3_reports_the_range_of_tds_target_value():
+    torch.manual_seed(0)
+    spec = Bounded(-1.0, 1.0, (ACT,))
+    actor = Actor(MLP(in_features=OBS, out_features=ACT, num_cells=[16]), spec=spec)
+    critic = TensorDictModule(
+        MLP(in_features=OBS + ACT, out_features=1, num_cells=[16]),
+        in_keys=["observation", "action"],
+        out_keys=["state_action_value"],
+    )
+    loss = MSETD3Loss(actor, critic, action_spec=spec)
+    assert isinstance(loss, TD3Loss)
+    out = loss(_data(discrete=False))
+    torch.testing.assert_close(out["target_min"], out["target_value"].min())
+    torch.testing.assert_close(out["target_max"], out["target_value"].max())
+
+
+def test_mse_tensordict_free_call_and_reduction_none():
+    loss = MSEDQNLoss(_dqn_actor(), action_space="one_hot", reduction="none")
+    data = _data(discrete=True)
+    out = loss(data.clone())
+    assert out["loss"].shape == (B,) and out["target_max"].shape == (B,)
+    loss = MSEDQNLoss(_dqn_actor(), action_space="one_hot")
+    kwargs = {
+        "observation": data["observation"],
+        "action": data["action"],
+        "next_observation": data["next", "observation"],
+        "next_reward": data["next", "reward"],
+        "next_done": data["next", "done"],
+        "next_terminated": data["next", "terminated"],
+    }
+    values = loss(**kwargs)
+    assert len(values) == len(loss.out_keys) == 1 + len(TARGET_KEYS)
+    ref = loss(data.clone())
+    for key, value in zip(loss.out_keys, values, strict=True):
+        torch.testing.assert_close(value, ref[key])
+
+
+# -- C51 ------------------------------------------------------------------------------------------
+
+
+def _c51_actor(uniform_target: bool = False):
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(
+        MLP(in_features=OBS, out_features=ATOMS * N_ACTIONS, num_cells=[16]),
+        torch.nn.Unflatten(-1, (ATOMS, N_ACTIONS)),
+    )
+    if uniform_target:  # every logit 0: uniform atom probabilities for every action
+        last = net[0][-1]
+        torch.nn.init.zeros_(last.weight)
+        torch.nn.init.zeros_(last.bias)
+    return DistributionalQValueActor(
+        net, support=torch.linspace(-10.0, 10.0, ATOMS), spec=OneHot(N_ACTIONS)
+    )
+
+
+def test_c51_loss_is_distributional_dqn_loss():
+    ours = C51DQNLoss(_c51_actor(), gamma=GAMMA, delay_value=True)
+    theirs = DistributionalDQNLoss(_c51_actor(), gamma=GAMMA, delay_value=True)
+    data = _data(discrete=True)
+    out, ref = ours(data.clone()), theirs(data.clone())
+    torch.testing.assert_close(out["loss"], ref["loss"])
+    for key in (*DIAGNOSTIC_KEYS, *TARGET_KEYS):
+        assert key in out.keys() and out[key].shape == () and not out[key].requires_grad
+
+
+def test_c51_diagnostics_hand_worked():
+    """Uniform next-state probabilities p_j = 1/51, atoms -10 + 0.4 j, reward 15, gamma 0.99:
+    Tz_j = 15 + 0.99 z_j spans [5.1, 24.9]. The target is 15 (outside [-10, 10]); the atoms
+    with Tz_j > 10 are those with z_j > -5.05, j = 13..50: 38 of 51; the projected mean is
+    (sum_j min(Tz_j, 10)) / 51. Terminal transitions have Tz_j = 15 for every atom."""
+    loss = C51DQNLoss(_c51_actor(uniform_target=True), gamma=GAMMA, delay_value=True)
+    data = _data(discrete=True, reward=torch.full((B, 1), 15.0))
+    out = loss(data.clone())
+    z = [-10.0 + 0.4 * j for j in range(ATOMS)]
+    clipped_mean = sum(min(15.0 + GAMMA * zj, 10.0) for zj in z) / ATOMS
+    terminal = data["next", "terminated"].squeeze(-1)
+    n_terminal = int(terminal.sum())
+    # terminal: every atom at 15 -> all mass clipped to 10, error 5
+    expected_error = ((B - n_terminal) * (15.0 - clipped_mean) + n_terminal * 5.0) / B
+    expected_mass = ((B - n_terminal) * 38 / 51 + n_terminal * 1.0) / B
+    assert out["out_of_range_fraction"].item() == pytest.approx(1.0)
+    assert out["truncated_mass"].item() == pytest.approx(expected_mass, rel=1e-5)
+    assert out["projection_error"].item() == pytest.approx(expected_error, rel=1e-5)
+    assert out["target_min"].item() == pytest.approx(15.0, rel=1e-5)
+    assert out["target_max"].item() == pytest.approx(15.0, rel=1e-5)
+    assert (out["v_min"].item(), out["v_max"].item()) == (-10.0, 10.0)
+
+
+def test_c51_diagnostics_inside_the_support_use_the_double_dqn_action():
+    """Reward 0.05: every Tz_j inside [-10, 10], no mass clipped; the target is the expected
+    Tz of the target network's distribution at the online network's greedy next action."""
+    loss = C51DQNLoss(_c51_actor(), gamma=GAMMA, delay_value=True)
+    with torch.no_grad():  # make the target network differ from the online one
+        for p in loss.target_value_network_params.values(True, True):
+            p.add_(0.1 * torch.randn_like(p))
+    data = _data(discrete=True, reward=torch.full((B, 1), 0.05))
+    out = loss(data.clone())
+    z = torch.linspace(-10.0, 10.0, ATOMS)
+    with torch.no_grad():
+        online = loss.value_network(data["next"].clone())
+        action = online["action"].argmax(-1)
+        with loss.target_value_network_params.to_module(loss.value_network):
+            log_p = loss.value_network(data["next"].clone())["action_value"]
+        p = log_p.exp()[torch.arange(B), :, action]
+        not_terminal = (~data["next", "terminated"]).float()
+        target = (p * (0.05 + GAMMA * not_terminal * z)).sum(-1)
+    torch.testing.assert_close(out["target_min"], target.min())
+    torch.testing.assert_close(out["target_max"], target.max())
+    assert out["out_of_range_fraction"].item() == 0.0
+    assert out["truncated_mass"].item() == 0.0
+    assert out["projection_error"].item() < 1e-5
