@@ -445,6 +445,7 @@ def write_run_info(run_dir: Path, cfg: DictConfig, algo: str) -> None:
         "algo": algo,
         "env": cfg.env.name,
         "loss": cfg.loss.name,
+        "label": f"{cfg.loss.name}{cfg.get('tag') or ''}",  # the method's name in reports
         "seed": int(cfg.seed),
         "preset": cfg.preset,
         "config": OmegaConf.to_container(cfg, resolve=True),

@@ -52,7 +52,8 @@ def find_runs(roots: list[Path]) -> dict[tuple[str, str, str], list[Path]]:
     for root in roots:
         for info_path in sorted(root.rglob("run.json")):
             info = json.loads(info_path.read_text())
-            label = info.get("label") or info["loss"]
+            tag = info.get("config", {}).get("tag") or ""
+            label = info.get("label") or f"{info['loss']}{tag}"
             groups[(info["algo"], info["env"], label)].append(info_path.parent)
     return groups
 

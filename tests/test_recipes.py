@@ -232,12 +232,14 @@ def test_killed_run_resumes_from_its_checkpoint(sig, tmp_path):
     assert steps == sorted(set(steps)) and steps[-1] == 6000
 
 
-def _fake_run(root: Path, loss: str, seed: int, returns: list[float], v_max: list[float]):
-    run = root / loss / f"seed{seed}"
+def _fake_run(root: Path, loss: str, seed: int, returns: list[float], v_max: list[float],
+              env: str = "Toy-v0", info: dict | None = None):
+    run = root / env / f"{loss}{(info or {}).get('label', '')}" / f"seed{seed}"
     (run / "logs" / "scalars" / "eval").mkdir(parents=True)
     (run / "logs" / "scalars" / "train").mkdir(parents=True)
     (run / "run.json").write_text(
-        json.dumps({"algo": "sac", "env": "Toy-v0", "loss": loss, "seed": seed, "preset": "cpu"})
+        json.dumps({"algo": "sac", "env": env, "loss": loss, "seed": seed, "preset": "cpu",
+                    **(info or {})})
     )
     steps = [1000 * (i + 1) for i in range(len(returns))]
     (run / "logs" / "scalars" / "eval" / "return.csv").write_text(
@@ -278,3 +280,35 @@ def test_iqm_and_bootstrap_against_hand_computation():
     assert lo == hi == 5.0
     lo, hi = report.bootstrap_ci(x, np.random.default_rng(0))
     assert lo < x.mean() < hi
+
+
+def test_report_groups_runs_by_method_and_tag(tmp_path):
+    """Runs of one loss with different tags (reward scales, initial intervals) are different
+    methods: by run.json's label, or, for runs written before it had one, by its config's tag."""
+    for seed in range(2):
+        _fake_run(tmp_path, "mse", seed, [0.0, 1.0], [0.0, 0.0], info={"label": "mse_x100"})
+        _fake_run(tmp_path, "mse", seed, [0.0, 2.0], [0.0, 0.0], info={"config": {"tag": "_x1"}})
+    groups = report.find_runs([tmp_path])
+    assert {k[2] for k in groups} == {"mse_x1", "mse_x100"}
+    assert all(len(runs) == 2 for runs in groups.values())
+
+
+def test_study_aggregates_hand_worked(tmp_path):
+    """Two tasks. Task A: first evaluations 0 and 0, finals of m1 (10, 10) and m2 (5, 5): best
+    mean 10, so m1 scores 1, 1 and m2 0.5, 0.5. Task B: first evaluations 10 and 30 (mean 20),
+    m1 finals (20, 20) -> 0, m2 finals (120, 120) -> 1 (m2 is best there)."""
+    import study_report
+
+    for seed in range(2):
+        _fake_run(tmp_path, "m1", seed, [0.0, 10.0], [1.0, 1.0], env="A")
+        _fake_run(tmp_path, "m2", seed, [0.0, 5.0], [1.0, 1.0], env="A")
+        _fake_run(tmp_path, "m1", seed, [10.0, 20.0], [1.0, 1.0], env="B")
+        _fake_run(tmp_path, "m2", seed, [30.0, 120.0], [1.0, 1.0], env="B")
+    scores = study_report.normalised_scores(report.find_runs([tmp_path]))
+    np.testing.assert_allclose(scores["m1"]["sac/A"], [1.0, 1.0])
+    np.testing.assert_allclose(scores["m2"]["sac/A"], [0.5, 0.5])
+    np.testing.assert_allclose(scores["m1"]["sac/B"], [0.0, 0.0])
+    np.testing.assert_allclose(scores["m2"]["sac/B"], [1.0, 1.0])
+    table = study_report.aggregate_table(report.find_runs([tmp_path]), np.random.default_rng(0))
+    # m2: scores 0.5, 0.5, 1, 1 -> IQM 0.75, mean 0.75; m1: 1, 1, 0, 0 -> 0.5
+    assert "| m2 | 4 | 0.75 [" in table and "| m1 | 4 | 0.50 [" in table

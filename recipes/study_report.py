@@ -1,0 +1,260 @@
+"""Figures and tables of the reproduction study (docs/results.md) from the committed logs.
+
+    .venv/bin/python recipes/study_report.py docs/study --out docs
+
+``docs/study/q1`` (SAC, initial intervals), ``q2`` (DQN on MinAtar), ``q3`` (DQN on CartPole,
+reward scales) hold one directory per run with its ``run.json`` and CSV scalars (copied from the
+study's run directories by ``scripts/study.sh export``). For each question this writes, under
+``--out/figures/<question>/``, what :mod:`report` makes (returns, interval and projection-error
+plots, per-task table), and into ``--out/figures/tables.md`` the aggregates:
+
+- Q1, Q2: a normalised score per run, ``(R - R_0) / (R_best - R_0)`` with ``R_0`` the mean
+  first evaluation of the task over all its runs (the untrained policies) and ``R_best`` the
+  best method's mean final return on the task, so 0 is "no learning" and 1 "as good as the
+  best method here"; per method the IQM and mean over all tasks and seeds, with 95% bootstrap
+  intervals that resample seeds within each task (Agarwal et al. 2021);
+- Q3: final return per method and reward scale, and the IQM over all scales and seeds;
+- Q4: for every AHL-Gaussian cell, how the interval and the projection error evolved
+  (``figures/q4/interval_runs.png`` and ``projection_error_runs.png`` show every run).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from report import (  # noqa: E402
+    BOOTSTRAP_SAMPLES,
+    _figure,
+    bootstrap_ci,
+    find_runs,
+    iqm,
+    make_report,
+    read_scalar,
+)
+
+QUESTIONS = {
+    "q1": "Q1: SAC, robustness to the initial interval",
+    "q2": "Q2: DQN on MinAtar",
+    "q3": "Q3: DQN on CartPole, reward scales",
+}
+
+
+def _last(run: Path, name: str) -> float | None:
+    s = read_scalar(run, name)
+    return None if s is None else float(s[1][-1])
+
+
+def _first(run: Path, name: str) -> float | None:
+    s = read_scalar(run, name)
+    return None if s is None else float(s[1][0])
+
+
+def _fmt(x: float, lo: float, hi: float, digits: int = 2) -> str:
+    return f"{x:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def stratified_bootstrap(
+    scores: dict[str, np.ndarray], stat, rng: np.random.Generator
+) -> tuple[float, float]:
+    """95% interval of ``stat`` over all tasks' scores, resampling seeds within each task."""
+    draws = []
+    for _ in range(BOOTSTRAP_SAMPLES):
+        sample = [x[rng.integers(0, len(x), len(x))] for x in scores.values()]
+        draws.append(stat(np.concatenate(sample)))
+    return float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
+
+
+def normalised_scores(groups) -> dict[str, dict[str, np.ndarray]]:
+    """method -> task -> per-seed normalised final scores (see the module docstring)."""
+    by_task: dict[str, dict[str, list[Path]]] = defaultdict(dict)
+    for (algo, env, label), runs in groups.items():
+        by_task[f"{algo}/{env}"][label] = runs
+    out: dict[str, dict[str, np.ndarray]] = defaultdict(dict)
+    for task, methods in by_task.items():
+        firsts = [_first(r, "eval/return") for runs in methods.values() for r in runs]
+        r0 = float(np.mean([f for f in firsts if f is not None]))
+        finals = {
+            m: np.array([v for v in (_last(r, "eval/return") for r in runs) if v is not None])
+            for m, runs in methods.items()
+        }
+        best = max(float(v.mean()) for v in finals.values() if len(v))
+        scale = best - r0 if abs(best - r0) > 1e-8 else 1.0
+        for m, v in finals.items():
+            out[m][task] = (v - r0) / scale
+    return out
+
+
+def aggregate_table(groups, rng: np.random.Generator) -> str:
+    scores = normalised_scores(groups)
+    lines = [
+        "| method | tasks x seeds | normalised score IQM [95% CI] | mean [95% CI] |",
+        "| --- | ---: | ---: | ---: |",
+    ]
+    rows = []
+    for method, per_task in scores.items():
+        allx = np.concatenate(list(per_task.values()))
+        q = float(iqm(allx))
+        q_ci = stratified_bootstrap(per_task, lambda x: float(iqm(x)), rng)
+        m_ci = stratified_bootstrap(per_task, np.mean, rng)
+        rows.append((q, f"| {method} | {len(allx)} | {_fmt(q, *q_ci)} | "
+                        f"{_fmt(float(allx.mean()), *m_ci)} |"))
+    lines += [row for _, row in sorted(rows, key=lambda r: -r[0])]
+    return "\n".join(lines) + "\n"
+
+
+def _split_tag(label: str) -> tuple[str, str]:
+    """``ahl_gauss_x100`` -> (``ahl_gauss``, ``x100``)."""
+    method, _, tag = label.rpartition("_x")
+    return (method, f"x{tag}") if method else (label, "")
+
+
+def reward_scale_table(groups, rng: np.random.Generator) -> str:
+    cells: dict[str, dict[str, np.ndarray]] = defaultdict(dict)
+    for (_, _, label), runs in groups.items():
+        method, scale = _split_tag(label)
+        cells[method][scale] = np.array(
+            [v for v in (_last(r, "eval/return") for r in runs) if v is not None]
+        )
+    scales = sorted({s for m in cells.values() for s in m}, key=lambda s: -float(s[1:]))
+    lines = [
+        "| method | " + " | ".join(f"reward x{s[1:]}: mean [95% CI]" for s in scales)
+        + " | IQM over all scales [95% CI] |",
+        "| --- | " + " | ".join("---:" for _ in scales) + " | ---: |",
+    ]
+    rows = []
+    for method, per_scale in cells.items():
+        parts = []
+        for s in scales:
+            x = per_scale.get(s)
+            parts.append("-" if x is None or not len(x) else
+                         f"{_fmt(float(x.mean()), *bootstrap_ci(x, rng), digits=1)} (n={len(x)})")
+        allx = np.concatenate([x for x in per_scale.values() if len(x)])
+        q = float(iqm(allx))
+        q_ci = stratified_bootstrap(per_scale, lambda x: float(iqm(x)), rng)
+        rows.append((q, f"| {method} | " + " | ".join(parts) + f" | {_fmt(q, *q_ci, digits=1)} |"))
+    lines += [row for _, row in sorted(rows, key=lambda r: -r[0])]
+    return "\n".join(lines) + "\n"
+
+
+def _stack(runs: list[Path], name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    series = [s for s in (read_scalar(r, name) for r in runs) if s is not None]
+    if not series:
+        return None
+    grid = sorted(set.intersection(*(set(s[0].tolist()) for s in series)))
+    if not grid:
+        return None
+    g = np.array(grid)
+    return g, np.stack([np.interp(g, s[0], s[1]) for s in series])
+
+
+def ahl_cells(roots: list[Path]) -> dict[tuple[str, str, str], list[Path]]:
+    return {
+        key: runs
+        for root in roots
+        for key, runs in find_runs([root]).items()
+        if key[2].startswith("ahl_gauss")
+    }
+
+
+def dynamics_table(cells) -> str:
+    lines = [
+        "| algorithm | environment | cell | seeds | v_max first log -> final (mean) | "
+        "v_max change over the last quarter | targets outside the interval at the end | "
+        "projection error: peak (at frame) -> final |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for (algo, env, label), runs in sorted(cells.items()):
+        vmax = _stack(runs, "train/v_max")
+        err = _stack(runs, "train/projection_error")
+        out = _stack(runs, "train/out_of_range_fraction")
+        if vmax is None or err is None:
+            continue
+        grid, v = vmax
+        quarter = int(np.searchsorted(grid, grid[-1] * 0.75))
+        change = np.abs(v[:, -1] - v[:, quarter]) / np.abs(v[:, -1])
+        mean_err = err[1].mean(0)
+        peak = int(np.argmax(mean_err))
+        frac = "-" if out is None else f"{100 * out[1][:, -1].mean():.2f}%"
+        lines.append(
+            f"| {algo} | {env} | {label} | {len(runs)} | {v[:, 0].mean():.3g} -> "
+            f"{v[:, -1].mean():.3g} | {100 * change.mean():.1f}% | {frac} | "
+            f"{mean_err[peak]:.3g} (at {int(err[0][peak])}) -> {mean_err[-1]:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_runs(cells, name: str, ylabel: str, path: Path, *, log: bool, overlay: str | None = None):
+    """One panel per task, every AHL run as a thin line, one colour per cell."""
+    by_task: dict[tuple[str, str], dict[str, list[Path]]] = defaultdict(dict)
+    for (algo, env, label), runs in sorted(cells.items()):
+        by_task[(algo, env)][label] = runs
+    fig, axes = _figure(len(by_task))
+    for ax, ((algo, env), labels) in zip(axes, by_task.items(), strict=False):
+        for i, (label, runs) in enumerate(labels.items()):
+            color = f"C{i}"
+            for j, run in enumerate(runs):
+                s = read_scalar(run, name)
+                if s is None:
+                    continue
+                y = np.maximum(np.abs(s[1]), 1e-12) if log else s[1]
+                ax.plot(s[0], y, color=color, lw=0.9, alpha=0.8,
+                        label=f"{label} (n={len(runs)})" if j == 0 else None)
+                t = read_scalar(run, overlay) if overlay else None
+                if t is not None:
+                    ax.plot(t[0], np.abs(t[1]) if log else t[1], color=color, lw=0.6,
+                            ls=":", alpha=0.8)
+        ax.set_yscale("log" if log else "symlog")
+        ax.set_title(f"{algo.upper()} on {env}")
+        ax.set_xlabel("environment frames")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("logs", type=Path, help="the study's logs (docs/study)")
+    parser.add_argument("--out", type=Path, default=Path("docs"))
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    figures = args.out / "figures"
+    tables = []
+    for q, title in QUESTIONS.items():
+        root = args.logs / q
+        if not root.is_dir():
+            continue
+        written = make_report([root], figures / q)
+        print(*written, sep="\n")
+        per_task = (figures / q / "results.md").read_text()
+        tables.append(f"## {title}\n\nFinal evaluation return per task:\n\n{per_task}")
+        groups = find_runs([root])
+        if q == "q3":
+            tables.append("Final return by reward scale (evaluation rewards unscaled):\n\n"
+                          + reward_scale_table(groups, rng))
+        else:
+            tables.append("Aggregate over tasks:\n\n" + aggregate_table(groups, rng))
+    cells = ahl_cells([args.logs / q for q in QUESTIONS if (args.logs / q).is_dir()])
+    if cells:
+        (figures / "q4").mkdir(parents=True, exist_ok=True)
+        plot_runs(cells, "train/v_max", "v_max (solid); largest target (dotted)",
+                  figures / "q4" / "interval_runs.png", log=False, overlay="train/target_max")
+        plot_runs(cells, "train/projection_error", "mean |projection error| of the targets",
+                  figures / "q4" / "projection_error_runs.png", log=True)
+        tables.append("## Q4: interval dynamics of every AHL-Gaussian cell\n\n"
+                      + dynamics_table(cells))
+    (figures / "tables.md").write_text("\n".join(tables))
+    print(figures / "tables.md")
+
+
+if __name__ == "__main__":
+    main()
