@@ -33,6 +33,7 @@ from report import (  # noqa: E402
     BOOTSTRAP_SAMPLES,
     _figure,
     bootstrap_ci,
+    curves,
     find_runs,
     iqm,
     make_report,
@@ -143,17 +144,6 @@ def reward_scale_table(groups, rng: np.random.Generator) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _stack(runs: list[Path], name: str) -> tuple[np.ndarray, np.ndarray] | None:
-    series = [s for s in (read_scalar(r, name) for r in runs) if s is not None]
-    if not series:
-        return None
-    grid = sorted(set.intersection(*(set(s[0].tolist()) for s in series)))
-    if not grid:
-        return None
-    g = np.array(grid)
-    return g, np.stack([np.interp(g, s[0], s[1]) for s in series])
-
-
 def ahl_cells(roots: list[Path]) -> dict[tuple[str, str, str], list[Path]]:
     return {
         key: runs
@@ -171,9 +161,9 @@ def dynamics_table(cells) -> str:
         "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for (algo, env, label), runs in sorted(cells.items()):
-        vmax = _stack(runs, "train/v_max")
-        err = _stack(runs, "train/projection_error")
-        out = _stack(runs, "train/out_of_range_fraction")
+        vmax = curves(runs, "train/v_max")
+        err = curves(runs, "train/projection_error")
+        out = curves(runs, "train/out_of_range_fraction")
         if vmax is None or err is None:
             continue
         grid, v = vmax
