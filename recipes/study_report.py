@@ -8,11 +8,13 @@ study's run directories by ``scripts/study.sh export``). For each question this 
 ``--out/figures/<question>/``, what :mod:`report` makes (returns, interval and projection-error
 plots, per-task table), and into ``--out/figures/tables.md`` the aggregates:
 
-- Q1, Q2: a normalised score per run, ``(R - R_0) / (R_best - R_0)`` with ``R_0`` the mean
-  first evaluation of the task over all its runs (the untrained policies) and ``R_best`` the
-  best method's mean final return on the task, so 0 is "no learning" and 1 "as good as the
-  best method here"; per method the IQM and mean over all tasks and seeds, with 95% bootstrap
-  intervals that resample seeds within each task (Agarwal et al. 2021);
+- Q1, Q2: a normalised score per run. MuJoCo tasks use the D4RL normalisation (Fu et al. 2020,
+  "D4RL": ``(R - R_random) / (R_expert - R_random)`` with their reference returns); other
+  tasks ``(R - R_0) / (R_top - R_0)`` with ``R_0`` the mean first evaluation of the task over
+  all its runs (the untrained policies) and ``R_top`` the best final return of any run on the
+  task (0: no learning, 1: the best run here). Per method the IQM and mean over all tasks and
+  seeds, with 95% bootstrap intervals that resample seeds within each task (Agarwal et al.
+  2021);
 - Q3: final return per method and reward scale, and the IQM over all scales and seeds;
 - Q4: for every AHL-Gaussian cell, how the interval and the projection error evolved
   (``figures/q4/interval_runs.png`` and ``projection_error_runs.png`` show every run).
@@ -39,6 +41,14 @@ from report import (  # noqa: E402
     make_report,
     read_scalar,
 )
+
+# D4RL's reference returns (random policy, expert), d4rl/infos.py (Fu et al. 2020)
+D4RL_REFERENCE = {
+    "HalfCheetah": (-280.178953, 12135.0),
+    "Hopper": (-20.272305, 3234.3),
+    "Walker2d": (1.629008, 4592.3),
+    "Ant": (-325.6, 3879.7),
+}
 
 QUESTIONS = {
     "q1": "Q1: SAC, robustness to the initial interval",
@@ -79,14 +89,18 @@ def normalised_scores(groups) -> dict[str, dict[str, np.ndarray]]:
         by_task[f"{algo}/{env}"][label] = runs
     out: dict[str, dict[str, np.ndarray]] = defaultdict(dict)
     for task, methods in by_task.items():
-        firsts = [_first(r, "eval/return") for runs in methods.values() for r in runs]
-        r0 = float(np.mean([f for f in firsts if f is not None]))
         finals = {
             m: np.array([v for v in (_last(r, "eval/return") for r in runs) if v is not None])
             for m, runs in methods.items()
         }
-        best = max(float(v.mean()) for v in finals.values() if len(v))
-        scale = best - r0 if abs(best - r0) > 1e-8 else 1.0
+        reference = D4RL_REFERENCE.get(task.split("/", 1)[1].split("-")[0])
+        if reference is not None:
+            r0, top = reference
+        else:
+            firsts = [_first(r, "eval/return") for runs in methods.values() for r in runs]
+            r0 = float(np.mean([f for f in firsts if f is not None]))
+            top = max(float(v.max()) for v in finals.values() if len(v))
+        scale = top - r0 if abs(top - r0) > 1e-8 else 1.0
         for m, v in finals.items():
             out[m][task] = (v - r0) / scale
     return out

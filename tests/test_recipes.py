@@ -294,21 +294,25 @@ def test_report_groups_runs_by_method_and_tag(tmp_path):
 
 
 def test_study_aggregates_hand_worked(tmp_path):
-    """Two tasks. Task A: first evaluations 0 and 0, finals of m1 (10, 10) and m2 (5, 5): best
-    mean 10, so m1 scores 1, 1 and m2 0.5, 0.5. Task B: first evaluations 10 and 30 (mean 20),
-    m1 finals (20, 20) -> 0, m2 finals (120, 120) -> 1 (m2 is best there)."""
+    """Task A: first evaluations all 0, finals of m1 (10, 20) and m2 (5, 5): the best run is 20,
+    so m1 scores 0.5, 1 and m2 0.25, 0.25. Task B: first evaluations 10 and 30 (mean 20), m1
+    finals (20, 20) -> 0, m2 finals (120, 120) -> 1. Hopper-v5 uses D4RL's reference returns
+    (-20.272305, 3234.3): a return of 1000 scores 1020.272305 / 3254.572305."""
     import study_report
 
     for seed in range(2):
-        _fake_run(tmp_path, "m1", seed, [0.0, 10.0], [1.0, 1.0], env="A")
+        _fake_run(tmp_path, "m1", seed, [0.0, 10.0 * (seed + 1)], [1.0, 1.0], env="A")
         _fake_run(tmp_path, "m2", seed, [0.0, 5.0], [1.0, 1.0], env="A")
         _fake_run(tmp_path, "m1", seed, [10.0, 20.0], [1.0, 1.0], env="B")
         _fake_run(tmp_path, "m2", seed, [30.0, 120.0], [1.0, 1.0], env="B")
+        _fake_run(tmp_path, "m1", seed, [0.0, 1000.0], [1.0, 1.0], env="Hopper-v5")
     scores = study_report.normalised_scores(report.find_runs([tmp_path]))
-    np.testing.assert_allclose(scores["m1"]["sac/A"], [1.0, 1.0])
-    np.testing.assert_allclose(scores["m2"]["sac/A"], [0.5, 0.5])
+    np.testing.assert_allclose(scores["m1"]["sac/A"], [0.5, 1.0])
+    np.testing.assert_allclose(scores["m2"]["sac/A"], [0.25, 0.25])
     np.testing.assert_allclose(scores["m1"]["sac/B"], [0.0, 0.0])
     np.testing.assert_allclose(scores["m2"]["sac/B"], [1.0, 1.0])
+    np.testing.assert_allclose(scores["m1"]["sac/Hopper-v5"], [1020.272305 / 3254.572305] * 2)
     table = study_report.aggregate_table(report.find_runs([tmp_path]), np.random.default_rng(0))
-    # m2: scores 0.5, 0.5, 1, 1 -> IQM 0.75, mean 0.75; m1: 1, 1, 0, 0 -> 0.5
-    assert "| m2 | 4 | 0.75 [" in table and "| m1 | 4 | 0.50 [" in table
+    # m2: 0.25, 0.25, 1, 1 -> IQM (middle two) 0.625; m1 without Hopper: 0.5, 1, 0, 0
+    assert "| m2 | 4 | 0.62 [" in table  # 0.625 printed with two decimals
+    assert "| m1 | 6 |" in table
