@@ -39,6 +39,7 @@ from report import (  # noqa: E402
     find_runs,
     iqm,
     make_report,
+    plot_metric,
     read_scalar,
 )
 
@@ -158,6 +159,17 @@ def reward_scale_table(groups, rng: np.random.Generator) -> str:
     return "\n".join(lines) + "\n"
 
 
+def plot_by_scale(groups, path: Path, rng: np.random.Generator) -> None:
+    """Q3's returns with one panel per reward scale (four methods each)."""
+    tasks: dict[tuple[str, str], dict[str, list[Path]]] = defaultdict(dict)
+    for (algo, env, label), runs in sorted(groups.items()):
+        method, scale = _split_tag(label)
+        tasks[(algo, f"{env}, reward {scale}")][method] = runs
+    order = sorted(tasks, key=lambda k: -float(k[1].rsplit(" x", 1)[1]))
+    plot_metric({k: tasks[k] for k in order}, "eval/return", "evaluation return (unscaled)",
+                path, rng)
+
+
 def ahl_cells(roots: list[Path]) -> dict[tuple[str, str, str], list[Path]]:
     return {
         key: runs
@@ -243,6 +255,7 @@ def main() -> None:
         tables.append(f"## {title}\n\nFinal evaluation return per task:\n\n{per_task}")
         groups = find_runs([root])
         if q == "q3":
+            plot_by_scale(groups, figures / q / "returns_by_scale.png", rng)
             tables.append("Final return by reward scale (evaluation rewards unscaled):\n\n"
                           + reward_scale_table(groups, rng))
         else:
