@@ -14,7 +14,8 @@
 #
 # Every run is a resumable recipe run under study/<question>/: relaunching this script after a
 # kill resumes the unfinished runs from their last checkpoint and skips the finished ones.
-# STUDY_JOBS (default 2) runs in parallel, one torch thread each.
+# STUDY_JOBS (default 2) runs in parallel, one torch thread each. Q1_SEEDS, Q2_SEEDS, Q3_SEEDS
+# (defaults 0,1,2 / 0,1,2 / 0,1,2,3,4) add seeds to a question without touching finished runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -25,7 +26,7 @@ COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=fa
 
 q1() {
   local budget=(
-    env=mujoco "env.name=HalfCheetah-v5,Hopper-v5" "seed=0,1,2"
+    env=mujoco "env.name=HalfCheetah-v5,Hopper-v5" "seed=${Q1_SEEDS:-0,1,2}"
     env.budget.cpu.total_frames=10000 env.budget.cpu.init_random_frames=2000
     env.budget.cpu.buffer_size=10000 env.budget.cpu.log_every=500
     env.budget.cpu.eval_every=2000 env.budget.cpu.checkpoint_every=5000
@@ -41,7 +42,7 @@ q1() {
 
 q2() {
   $PY recipes/dqn.py "${COMMON[@]}" env=minatar "env.name=Breakout,SpaceInvaders" \
-    "loss=mse,c51,hl_gauss,ahl_gauss,target_scaled" "seed=0,1,2" \
+    "loss=mse,c51,hl_gauss,ahl_gauss,target_scaled" "seed=${Q2_SEEDS:-0,1,2}" \
     env.budget.cpu.total_frames=20000 env.budget.cpu.init_random_frames=2000 \
     env.budget.cpu.eps_decay_frames=10000 env.budget.cpu.buffer_size=20000 \
     env.budget.cpu.log_every=1000 env.budget.cpu.eval_every=4000 \
@@ -51,7 +52,7 @@ q2() {
 q3() {
   for scale in 1 100 0.01; do
     $PY recipes/dqn.py "${COMMON[@]}" env=cartpole "env.reward_scale=$scale" "tag=_x$scale" \
-      "loss=mse,hl_gauss,ahl_gauss,target_scaled" "seed=0,1,2,3,4" \
+      "loss=mse,hl_gauss,ahl_gauss,target_scaled" "seed=${Q3_SEEDS:-0,1,2,3,4}" \
       env.budget.cpu.total_frames=12000 env.budget.cpu.eval_every=3000 \
       env.budget.cpu.checkpoint_every=6000 hydra.sweep.dir=study/q3
   done
