@@ -15,7 +15,8 @@
 # Every run is a resumable recipe run under study/<question>/: relaunching this script after a
 # kill resumes the unfinished runs from their last checkpoint and skips the finished ones.
 # STUDY_JOBS (default 2) runs in parallel, one torch thread each. Q1_SEEDS, Q2_SEEDS, Q3_SEEDS
-# (defaults 0,1,2 / 0,1,2 / 0,1,2,3,4) add seeds to a question without touching finished runs.
+# (defaults 0,1,2 / 0,1,2 / 0,1,2,3,4) add seeds to a question without touching finished runs;
+# Q1_ENVS (default HalfCheetah-v5,Hopper-v5) restricts Q1 to some tasks.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -26,7 +27,7 @@ COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=fa
 
 q1() {
   local budget=(
-    env=mujoco "env.name=HalfCheetah-v5,Hopper-v5" "seed=${Q1_SEEDS:-0,1,2}"
+    env=mujoco "env.name=${Q1_ENVS:-HalfCheetah-v5,Hopper-v5}" "seed=${Q1_SEEDS:-0,1,2}"
     env.budget.cpu.total_frames=10000 env.budget.cpu.init_random_frames=2000
     env.budget.cpu.buffer_size=10000 env.budget.cpu.log_every=500
     env.budget.cpu.eval_every=2000 env.budget.cpu.checkpoint_every=5000
