@@ -18,11 +18,17 @@ plots, per-task table), and into ``--out/figures/tables.md`` the aggregates:
 - Q3: final return per method and reward scale, and the IQM over all scales and seeds;
 - Q4: for every AHL-Gaussian cell, how the interval and the projection error evolved
   (``figures/q4/interval_runs.png`` and ``projection_error_runs.png`` show every run).
+
+With ``--results docs/results.md`` the tables also go into that (hand-written) page: every block
+between ``<!-- report:NAME -->`` and ``<!-- /report:NAME -->`` is replaced by the table NAME
+(``q1_tasks``, ``q1_aggregate``, ``q2_tasks``, ``q2_aggregate``, ``q3_tasks``, ``q3_scales``,
+``q4_dynamics``), so the page's numbers are always the ones the committed logs give.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 from collections import defaultdict
 from pathlib import Path
 
@@ -237,14 +243,41 @@ def plot_runs(cells, name: str, ylabel: str, path: Path, *, log: bool, overlay: 
     plt.close(fig)
 
 
+BLOCKS = ("q1_tasks", "q1_aggregate", "q2_tasks", "q2_aggregate", "q3_tasks", "q3_scales",
+          "q4_dynamics")
+_BLOCK = re.compile(r"(<!-- report:(\w+) -->\n)(.*?)(<!-- /report:\2 -->)", re.S)
+
+
+def fill_blocks(page: str, tables: dict[str, str]) -> str:
+    """Replace each ``<!-- report:NAME -->`` ... ``<!-- /report:NAME -->`` block of ``page``
+    by ``tables[NAME]``; a NAME the report did not make raises ValueError naming those it did."""
+    unknown = sorted({m.group(2) for m in _BLOCK.finditer(page)} - tables.keys())
+    if unknown:
+        raise ValueError(
+            f"results page has report blocks {unknown} that the logs do not give; "
+            f"accepted: {sorted(tables)}"
+        )
+    return _BLOCK.sub(lambda m: m.group(1) + tables[m.group(2)] + m.group(4), page)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("logs", type=Path, help="the study's logs (docs/study)")
     parser.add_argument("--out", type=Path, default=Path("docs"))
+    parser.add_argument("--results", type=Path, default=None,
+                        help="a page whose <!-- report:NAME --> blocks get the tables")
     args = parser.parse_args()
+    if args.results is not None:
+        if not args.results.is_file():
+            parser.error(f"--results {args.results}: no such file")
+        try:  # a misspelt block fails before any work
+            fill_blocks(args.results.read_text(), dict.fromkeys(BLOCKS, ""))
+        except ValueError as e:
+            parser.error(f"--results {args.results}: {e}")
     rng = np.random.default_rng(0)
     figures = args.out / "figures"
     tables = []
+    named: dict[str, str] = {}
     for q, title in QUESTIONS.items():
         root = args.logs / q
         if not root.is_dir():
@@ -252,14 +285,17 @@ def main() -> None:
         written = make_report([root], figures / q)
         print(*written, sep="\n")
         per_task = (figures / q / "results.md").read_text()
+        named[f"{q}_tasks"] = per_task
         tables.append(f"## {title}\n\nFinal evaluation return per task:\n\n{per_task}")
         groups = find_runs([root])
         if q == "q3":
             plot_by_scale(groups, figures / q / "returns_by_scale.png", rng)
+            named["q3_scales"] = reward_scale_table(groups, rng)
             tables.append("Final return by reward scale (evaluation rewards unscaled):\n\n"
-                          + reward_scale_table(groups, rng))
+                          + named["q3_scales"])
         else:
-            tables.append("Aggregate over tasks:\n\n" + aggregate_table(groups, rng))
+            named[f"{q}_aggregate"] = aggregate_table(groups, rng)
+            tables.append("Aggregate over tasks:\n\n" + named[f"{q}_aggregate"])
     cells = ahl_cells([args.logs / q for q in QUESTIONS if (args.logs / q).is_dir()])
     if cells:
         (figures / "q4").mkdir(parents=True, exist_ok=True)
@@ -267,10 +303,14 @@ def main() -> None:
                   figures / "q4" / "interval_runs.png", log=False, overlay="train/target_max")
         plot_runs(cells, "train/projection_error", "mean |projection error| of the targets",
                   figures / "q4" / "projection_error_runs.png", log=True)
+        named["q4_dynamics"] = dynamics_table(cells)
         tables.append("## Q4: interval dynamics of every AHL-Gaussian cell\n\n"
-                      + dynamics_table(cells))
+                      + named["q4_dynamics"])
     (figures / "tables.md").write_text("\n".join(tables))
     print(figures / "tables.md")
+    if args.results is not None:
+        args.results.write_text(fill_blocks(args.results.read_text(), named))
+        print(args.results)
 
 
 if __name__ == "__main__":

@@ -4,19 +4,21 @@
 #   bash scripts/study.sh [q1|q2|q3|export|report|all ...]     (default: all)
 #
 # q1: SAC on HalfCheetah-v5 and Hopper-v5, AHL-Gaussian and HL-Gauss started at [-1, 1],
-#     [-10, 10] and [-1000, 1000], MSE and target-scaled (method 1); 3 seeds.
+#     [-10, 10] and [-1000, 1000], MSE and target-scaled (method 1); 5 seeds on Hopper, 3 on
+#     HalfCheetah (its runs are the slowest and, at this budget, nothing learns there).
 # q2: DQN on MinAtar Breakout and SpaceInvaders: MSE, C51, HL-Gauss [-10, 10], AHL-Gaussian,
-#     target-scaled; 3 seeds.
+#     target-scaled; 5 seeds.
 # q3: DQN on CartPole with training rewards multiplied by 1, 100 and 0.01 (env.reward_scale):
 #     MSE, HL-Gauss [-10, 10], AHL-Gaussian, target-scaled; 5 seeds.
 # export: copies every run's run.json and CSV scalars from study/ into docs/study/ (committed).
-# report: makes the plots and tables of docs/ from docs/study/ (the committed logs).
+# report: makes the plots and tables of docs/ from docs/study/ (the committed logs) and writes
+#     the tables into docs/results.md's report blocks.
 #
 # Every run is a resumable recipe run under study/<question>/: relaunching this script after a
 # kill resumes the unfinished runs from their last checkpoint and skips the finished ones.
 # STUDY_JOBS (default 2) runs in parallel, one torch thread each. Q1_SEEDS, Q2_SEEDS, Q3_SEEDS
-# (defaults 0,1,2 / 0,1,2 / 0,1,2,3,4) add seeds to a question without touching finished runs;
-# Q1_ENVS (default HalfCheetah-v5,Hopper-v5) restricts Q1 to some tasks.
+# (Hydra sweep lists such as 0,1,2) change a question's seeds without touching finished runs;
+# Q1_ENVS (e.g. Hopper-v5) restricts Q1 to some tasks, with Q1_SEEDS (default 0,1,2,3,4) for all.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -26,8 +28,17 @@ JOBS=${STUDY_JOBS:-2}
 COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)
 
 q1() {
+  if [ -n "${Q1_ENVS:-}" ]; then
+    q1_cells "$Q1_ENVS" "${Q1_SEEDS:-0,1,2,3,4}"
+  else
+    q1_cells Hopper-v5 "${Q1_SEEDS:-0,1,2,3,4}"
+    q1_cells HalfCheetah-v5 "${Q1_SEEDS:-0,1,2}"
+  fi
+}
+
+q1_cells() {  # envs seeds
   local budget=(
-    env=mujoco "env.name=${Q1_ENVS:-HalfCheetah-v5,Hopper-v5}" "seed=${Q1_SEEDS:-0,1,2}"
+    env=mujoco "env.name=$1" "seed=$2"
     env.budget.cpu.total_frames=10000 env.budget.cpu.init_random_frames=2000
     env.budget.cpu.buffer_size=10000 env.budget.cpu.log_every=500
     env.budget.cpu.eval_every=2000 env.budget.cpu.checkpoint_every=5000
@@ -43,7 +54,7 @@ q1() {
 
 q2() {
   $PY recipes/dqn.py "${COMMON[@]}" env=minatar "env.name=Breakout,SpaceInvaders" \
-    "loss=mse,c51,hl_gauss,ahl_gauss,target_scaled" "seed=${Q2_SEEDS:-0,1,2}" \
+    "loss=mse,c51,hl_gauss,ahl_gauss,target_scaled" "seed=${Q2_SEEDS:-0,1,2,3,4}" \
     env.budget.cpu.total_frames=20000 env.budget.cpu.init_random_frames=2000 \
     env.budget.cpu.eps_decay_frames=10000 env.budget.cpu.buffer_size=20000 \
     env.budget.cpu.log_every=1000 env.budget.cpu.eval_every=4000 \
@@ -74,7 +85,7 @@ export_logs() {
 }
 
 report() {
-  $PY recipes/study_report.py docs/study --out docs
+  $PY recipes/study_report.py docs/study --out docs --results docs/results.md
 }
 
 steps=("$@")

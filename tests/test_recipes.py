@@ -316,3 +316,19 @@ def test_study_aggregates_hand_worked(tmp_path):
     # m2: 0.25, 0.25, 1, 1 -> IQM (middle two) 0.625; m1 without Hopper: 0.5, 1, 0, 0
     assert "| m2 | 4 | 0.62 [" in table  # 0.625 printed with two decimals
     assert "| m1 | 6 |" in table
+
+
+def test_study_report_fills_the_results_page_blocks():
+    """The page's prose stays; each marked block gets its table, however often it is refilled;
+    a block name the report does not make is refused with the accepted names."""
+    import study_report
+
+    page = ("# Results\n\nprose before\n<!-- report:q1_aggregate -->\nold numbers\n"
+            "<!-- /report:q1_aggregate -->\nprose after\n")
+    once = study_report.fill_blocks(page, {"q1_aggregate": "| new |\n"})
+    assert once == ("# Results\n\nprose before\n<!-- report:q1_aggregate -->\n| new |\n"
+                    "<!-- /report:q1_aggregate -->\nprose after\n")
+    assert study_report.fill_blocks(once, {"q1_aggregate": "| new |\n"}) == once
+    with pytest.raises(ValueError, match=r"\['q9'\].*accepted: \['q1_aggregate'\]"):
+        study_report.fill_blocks("<!-- report:q9 -->\nx\n<!-- /report:q9 -->\n",
+                                 {"q1_aggregate": ""})
