@@ -2,9 +2,10 @@
 
     .venv/bin/python recipes/study_report.py docs/study --out docs
 
-``docs/study/q1`` (SAC, initial intervals), ``q2`` (DQN on MinAtar), ``q3`` (DQN on CartPole,
-reward scales) hold one directory per run with its ``run.json`` and CSV scalars (copied from the
-study's run directories by ``scripts/study.sh export``). For each question this writes, under
+``docs/study/q1`` (SAC, initial intervals), ``q2`` (DQN on MinAtar), ``q2_long`` (the same at
+five times the frames), ``q3`` (DQN on CartPole, reward scales) hold one directory per run
+with its ``run.json`` and CSV scalars (copied from the study's run directories by
+``scripts/study.sh export``). For each question this writes, under
 ``--out/figures/<question>/``, what :mod:`report` makes (returns, interval and projection-error
 plots, per-task table), and into ``--out/figures/tables.md`` the aggregates:
 
@@ -21,8 +22,9 @@ plots, per-task table), and into ``--out/figures/tables.md`` the aggregates:
 
 With ``--results docs/results.md`` the tables also go into that (hand-written) page: every block
 between ``<!-- report:NAME -->`` and ``<!-- /report:NAME -->`` is replaced by the table NAME
-(``q1_tasks``, ``q1_aggregate``, ``q2_tasks``, ``q2_aggregate``, ``q3_tasks``, ``q3_scales``,
-``q4_dynamics``), so the page's numbers are always the ones the committed logs give.
+(``q1_tasks``, ``q1_aggregate``, ``q2_tasks``, ``q2_aggregate``, ``q2_long_tasks``,
+``q2_long_aggregate``, ``q3_tasks``, ``q3_scales``, ``q4_dynamics``), so the page's numbers
+are always the ones the committed logs give.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ D4RL_REFERENCE = {
 QUESTIONS = {
     "q1": "Q1: SAC, robustness to the initial interval",
     "q2": "Q2: DQN on MinAtar",
+    "q2_long": "Q2 at 100,000 frames: DQN on MinAtar",
     "q3": "Q3: DQN on CartPole, reward scales",
 }
 
@@ -176,12 +179,14 @@ def plot_by_scale(groups, path: Path, rng: np.random.Generator) -> None:
                 path, rng)
 
 
-def ahl_cells(roots: list[Path]) -> dict[tuple[str, str, str], list[Path]]:
+def ahl_cells(roots: dict[str, Path]) -> dict[tuple[str, str, str], list[Path]]:
+    """The AHL-Gaussian cells of every question, ``(algo, env, label)`` -> runs; the label gets
+    the question's ``CELL_SUFFIX`` so two questions' cells on one task stay apart."""
     return {
-        key: runs
-        for root in roots
-        for key, runs in find_runs([root]).items()
-        if key[2].startswith("ahl_gauss")
+        (algo, env, label + CELL_SUFFIX.get(q, "")): runs
+        for q, root in roots.items()
+        for (algo, env, label), runs in find_runs([root]).items()
+        if label.startswith("ahl_gauss")
     }
 
 
@@ -243,8 +248,10 @@ def plot_runs(cells, name: str, ylabel: str, path: Path, *, log: bool, overlay: 
     plt.close(fig)
 
 
-BLOCKS = ("q1_tasks", "q1_aggregate", "q2_tasks", "q2_aggregate", "q3_tasks", "q3_scales",
-          "q4_dynamics")
+BLOCKS = ("q1_tasks", "q1_aggregate", "q2_tasks", "q2_aggregate", "q2_long_tasks",
+          "q2_long_aggregate", "q3_tasks", "q3_scales", "q4_dynamics")
+# how Q4 tells a question's AHL cells from another's on the same task
+CELL_SUFFIX = {"q2_long": " (100k frames)"}
 _BLOCK = re.compile(r"(<!-- report:(\w+) -->\n)(.*?)(<!-- /report:\2 -->)", re.S)
 
 
@@ -296,7 +303,7 @@ def main() -> None:
         else:
             named[f"{q}_aggregate"] = aggregate_table(groups, rng)
             tables.append("Aggregate over tasks:\n\n" + named[f"{q}_aggregate"])
-    cells = ahl_cells([args.logs / q for q in QUESTIONS if (args.logs / q).is_dir()])
+    cells = ahl_cells({q: args.logs / q for q in QUESTIONS if (args.logs / q).is_dir()})
     if cells:
         (figures / "q4").mkdir(parents=True, exist_ok=True)
         plot_runs(cells, "train/v_max", "v_max (solid); largest target (dotted)",

@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # The reproduction study of docs/results.md at CPU scale.
 #
-#   bash scripts/study.sh [q1|q2|q3|export|report|all ...]     (default: all)
+#   bash scripts/study.sh [q1|q2|q2_long|q3|export|report|all ...]     (default: all)
 #
 # q1: SAC on HalfCheetah-v5 and Hopper-v5, AHL-Gaussian and HL-Gauss started at [-1, 1],
-#     [-10, 10] and [-1000, 1000], MSE and target-scaled (method 1); 5 seeds on Hopper, 3 on
-#     HalfCheetah (its runs are the slowest and, at this budget, nothing learns there).
+#     [-10, 10] and [-1000, 1000], MSE and target-scaled (method 1); 5 seeds.
 # q2: DQN on MinAtar Breakout and SpaceInvaders: MSE, C51, HL-Gauss [-10, 10], AHL-Gaussian,
-#     target-scaled; 5 seeds.
+#     target-scaled; 5 seeds, 20,000 frames.
+# q2_long: q2 at 100,000 frames (5x), 3 seeds.
 # q3: DQN on CartPole with training rewards multiplied by 1, 100 and 0.01 (env.reward_scale):
 #     MSE, HL-Gauss [-10, 10], AHL-Gaussian, target-scaled; 5 seeds.
 # export: copies every run's run.json and CSV scalars from study/ into docs/study/ (committed).
@@ -16,9 +16,9 @@
 #
 # Every run is a resumable recipe run under study/<question>/: relaunching this script after a
 # kill resumes the unfinished runs from their last checkpoint and skips the finished ones.
-# STUDY_JOBS (default 2) runs in parallel, one torch thread each. Q1_SEEDS, Q2_SEEDS, Q3_SEEDS
-# (Hydra sweep lists such as 0,1,2) change a question's seeds without touching finished runs;
-# Q1_ENVS (e.g. Hopper-v5) restricts Q1 to some tasks, with Q1_SEEDS (default 0,1,2,3,4) for all.
+# STUDY_JOBS (default 2) runs in parallel, one torch thread each. Q1_SEEDS, Q2_SEEDS,
+# Q2_LONG_SEEDS, Q3_SEEDS (Hydra sweep lists such as 0,1,2) change a question's seeds without
+# touching finished runs; Q1_ENVS (default Hopper-v5,HalfCheetah-v5) restricts Q1 to some tasks.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -28,17 +28,8 @@ JOBS=${STUDY_JOBS:-2}
 COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)
 
 q1() {
-  if [ -n "${Q1_ENVS:-}" ]; then
-    q1_cells "$Q1_ENVS" "${Q1_SEEDS:-0,1,2,3,4}"
-  else
-    q1_cells Hopper-v5 "${Q1_SEEDS:-0,1,2,3,4}"
-    q1_cells HalfCheetah-v5 "${Q1_SEEDS:-0,1,2}"
-  fi
-}
-
-q1_cells() {  # envs seeds
   local budget=(
-    env=mujoco "env.name=$1" "seed=$2"
+    env=mujoco "env.name=${Q1_ENVS:-Hopper-v5,HalfCheetah-v5}" "seed=${Q1_SEEDS:-0,1,2,3,4}"
     env.budget.cpu.total_frames=10000 env.budget.cpu.init_random_frames=2000
     env.budget.cpu.buffer_size=10000 env.budget.cpu.log_every=500
     env.budget.cpu.eval_every=2000 env.budget.cpu.checkpoint_every=5000
@@ -52,13 +43,22 @@ q1_cells() {  # envs seeds
   $PY recipes/sac.py "${COMMON[@]}" "${budget[@]}" "loss=mse,target_scaled"
 }
 
+minatar() {  # sweep dir, games, seeds, frames, epsilon decay frames, log, eval, checkpoint every
+  $PY recipes/dqn.py "${COMMON[@]}" env=minatar "env.name=$2" \
+    "loss=mse,c51,hl_gauss,ahl_gauss,target_scaled" "seed=$3" \
+    "env.budget.cpu.total_frames=$4" env.budget.cpu.init_random_frames=2000 \
+    "env.budget.cpu.eps_decay_frames=$5" "env.budget.cpu.buffer_size=$4" \
+    "env.budget.cpu.log_every=$6" "env.budget.cpu.eval_every=$7" \
+    "env.budget.cpu.checkpoint_every=$8" "hydra.sweep.dir=$1"
+}
+
 q2() {
-  $PY recipes/dqn.py "${COMMON[@]}" env=minatar "env.name=Breakout,SpaceInvaders" \
-    "loss=mse,c51,hl_gauss,ahl_gauss,target_scaled" "seed=${Q2_SEEDS:-0,1,2,3,4}" \
-    env.budget.cpu.total_frames=20000 env.budget.cpu.init_random_frames=2000 \
-    env.budget.cpu.eps_decay_frames=10000 env.budget.cpu.buffer_size=20000 \
-    env.budget.cpu.log_every=1000 env.budget.cpu.eval_every=4000 \
-    env.budget.cpu.checkpoint_every=5000 hydra.sweep.dir=study/q2
+  minatar study/q2 Breakout,SpaceInvaders "${Q2_SEEDS:-0,1,2,3,4}" 20000 10000 1000 4000 5000
+}
+
+q2_long() {
+  minatar study/q2_long SpaceInvaders,Breakout "${Q2_LONG_SEEDS:-0,1,2}" 100000 20000 2000 10000 \
+    25000
 }
 
 q3() {
@@ -71,7 +71,7 @@ q3() {
 }
 
 export_logs() {
-  for q in q1 q2 q3; do
+  for q in q1 q2 q2_long q3; do
     [ -d "study/$q" ] || continue
     find "study/$q" -name run.json | while read -r info; do
       run=$(dirname "$info")
@@ -89,12 +89,12 @@ report() {
 }
 
 steps=("$@")
-[ ${#steps[@]} -eq 0 ] && steps=(q3 q1 q2 export report)
-[ "${steps[*]}" = all ] && steps=(q3 q1 q2 export report)
+[ ${#steps[@]} -eq 0 ] && steps=(q3 q2 q1 q2_long export report)
+[ "${steps[*]}" = all ] && steps=(q3 q2 q1 q2_long export report)
 for step in "${steps[@]}"; do
   case "$step" in
-    q1|q2|q3|report) "$step" ;;
+    q1|q2|q2_long|q3|report) "$step" ;;
     export) export_logs ;;
-    *) echo "unknown step '$step': expected q1, q2, q3, export, report or all" >&2; exit 2 ;;
+    *) echo "unknown step '$step': expected q1, q2, q2_long, q3, export, report or all" >&2; exit 2 ;;
   esac
 done

@@ -332,3 +332,18 @@ def test_study_report_fills_the_results_page_blocks():
     with pytest.raises(ValueError, match=r"\['q9'\].*accepted: \['q1_aggregate'\]"):
         study_report.fill_blocks("<!-- report:q9 -->\nx\n<!-- /report:q9 -->\n",
                                  {"q1_aggregate": ""})
+
+
+def test_study_dynamics_keeps_two_questions_cells_on_one_task_apart(tmp_path):
+    """Q2 and its longer version both have an AHL cell on the same game: Q4 shows both."""
+    import study_report
+
+    _fake_run(tmp_path / "q2", "ahl_gauss", 0, [0.0, 1.0], [1.0, 2.0], env="Breakout")
+    _fake_run(tmp_path / "q2_long", "ahl_gauss", 0, [0.0, 1.0], [1.0, 3.0], env="Breakout")
+    _fake_run(tmp_path / "q2_long", "mse", 0, [0.0, 1.0], [0.0, 0.0], env="Breakout")
+    cells = study_report.ahl_cells({"q2": tmp_path / "q2", "q2_long": tmp_path / "q2_long"})
+    assert set(cells) == {("sac", "Breakout", "ahl_gauss"),
+                          ("sac", "Breakout", "ahl_gauss (100k frames)")}
+    table = study_report.dynamics_table(cells)
+    assert "| ahl_gauss | 1 | 1 -> 2 |" in table
+    assert "| ahl_gauss (100k frames) | 1 | 1 -> 3 |" in table
