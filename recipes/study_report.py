@@ -248,8 +248,12 @@ def plot_runs(cells, name: str, ylabel: str, path: Path, *, log: bool, overlay: 
     plt.close(fig)
 
 
-BLOCKS = ("q1_tasks", "q1_aggregate", "q2_tasks", "q2_aggregate", "q2_long_tasks",
-          "q2_long_aggregate", "q3_tasks", "q3_scales", "q4_dynamics")
+# the tables main() makes, by name: per question its per-task table and its aggregate (Q3: the
+# reward-scale table), then Q4's
+BLOCKS = (
+    *(f"{q}_{t}" for q in QUESTIONS for t in ("tasks", "scales" if q == "q3" else "aggregate")),
+    "q4_dynamics",
+)
 # how Q4 tells a question's AHL cells from another's on the same task
 CELL_SUFFIX = {"q2_long": " (100k frames)"}
 _BLOCK = re.compile(r"(<!-- report:(\w+) -->\n)(.*?)(<!-- /report:\2 -->)", re.S)
