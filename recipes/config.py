@@ -24,6 +24,7 @@ ANY_CRITIC_LOSSES = (
     "reward_range",
     "reward_norm",
     "running_stats",
+    "simba_v2",
 )
 LOSSES: dict[str, tuple[str, ...]] = {
     "dqn": (*ANY_CRITIC_LOSSES, "c51"),  # C51's atoms need one distribution per discrete action

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torch import nn
@@ -31,6 +32,7 @@ from recipes.environments import make_env
 from recipes.evaluation import Throughput, episode_returns, evaluate
 from recipes.logs import log_metrics, loss_metrics, make_logger, truncate_csv_logs, write_run_info
 from recipes.replay import make_replay_buffer
+from torchrl_ahl.rewards import SimbaV2RewardScaling
 
 
 @dataclass
@@ -119,20 +121,45 @@ class UpdateSchedule:
 
 
 def learn(
-    agent: Agent, buffer: TensorDictReplayBuffer, n: int, updates: int, device: torch.device
+    agent: Agent,
+    buffer: TensorDictReplayBuffer,
+    n: int,
+    updates: int,
+    device: torch.device,
+    reward_scaling: SimbaV2RewardScaling | None = None,
 ) -> tuple[TensorDictBase | None, int]:
-    """``n`` updates on samples of ``buffer`` moved to ``device``, priorities written back when
-    the buffer is prioritized; the last loss output and the new update count."""
+    """``n`` updates on samples of ``buffer`` moved to ``device`` (their rewards divided by
+    ``reward_scaling``'s current scale, when given), priorities written back when the buffer is
+    prioritized; the last loss output and the new update count."""
     loss_td = None
     prioritized = isinstance(buffer, TensorDictPrioritizedReplayBuffer)
     for _ in range(n):
         sample = buffer.sample().to(device, non_blocking=True)
+        if reward_scaling is not None:
+            sample = reward_scaling(sample)
         loss_td = agent.update(sample, updates)
         updates += 1
         if prioritized:
             sample.set("td_error", loss_td["td_error"])
             buffer.update_tensordict_priority(sample)
     return loss_td, updates
+
+
+def make_reward_scaling(cfg: DictConfig, device: torch.device) -> SimbaV2RewardScaling | None:
+    """The reward transform of ``cfg.loss.reward_scaling`` (Hydra's ``instantiate``; e.g.
+    ``loss=simba_v2``), for the collector's ``num_envs x num_workers`` environments, or
+    ``None``."""
+    spec = cfg.loss.get("reward_scaling")
+    if spec is None:
+        return None
+    envs = int(cfg.collector.get("num_envs", 1)) * int(cfg.collector.num_workers)
+    scaling = instantiate(spec, num_envs=envs)
+    if not isinstance(scaling, SimbaV2RewardScaling):
+        raise TypeError(
+            f"loss.reward_scaling must build a torchrl_ahl.rewards.SimbaV2RewardScaling, got "
+            f"{type(scaling).__name__}"
+        )
+    return scaling.to(device)
 
 
 def run_directory(cfg: DictConfig) -> Path:
@@ -165,6 +192,7 @@ def train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     eval_env.set_seed(cfg.seed + 10_000)
     buffer = make_replay_buffer(cfg, run_dir)
     checkpointer = Checkpointer(run_dir, keep=cfg.checkpoint.keep)
+    reward_scaling = make_reward_scaling(cfg, device)
 
     frames, updates = 0, 0
     latest = checkpointer.latest()
@@ -174,6 +202,8 @@ def train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
         agent.collect_policy.load_state_dict(state["collect_policy"])
         for name, opt in agent.optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
+        if reward_scaling is not None:
+            reward_scaling.load_state_dict(state["reward_scaling"])
         frames, updates = state["frames"], state["updates"]
         set_rng_state(state["rng"])
         truncate_csv_logs(run_dir, frames)
@@ -215,6 +245,11 @@ def train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
                 "collect_policy": agent.collect_policy.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in agent.optimizers.items()},
                 "rng": rng_state(),
+                **(
+                    {"reward_scaling": reward_scaling.state_dict()}
+                    if reward_scaling is not None
+                    else {}
+                ),
             },
             buffer if cfg.checkpoint.save_buffer else None,
         )
@@ -222,12 +257,16 @@ def train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     schedule = UpdateSchedule(cfg.optim.updates_per_batch, cfg.collector.frames_per_batch)
     loss_td = None
     for batch in collector:
+        if reward_scaling is not None:
+            reward_scaling.observe(batch)
         batch = batch.reshape(-1)
         frames += batch.numel()
         buffer.extend(batch)
         recent_returns += episode_returns(batch)
         if frames >= init_random_frames and len(buffer) >= cfg.optim.batch_size:
-            out, updates = learn(agent, buffer, schedule(batch.numel()), updates, device)
+            out, updates = learn(
+                agent, buffer, schedule(batch.numel()), updates, device, reward_scaling
+            )
             loss_td = out if out is not None else loss_td
             collector.update_policy_weights_()
         agent.after_batch(frames)

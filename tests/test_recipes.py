@@ -167,6 +167,23 @@ def test_an_invalid_command_line_fails_with_the_accepted_values(as_file, tmp_pat
     assert not (tmp_path / "run.json").exists()
 
 
+def test_simba_v2_scaling_sees_every_frame_once_and_resumes(tmp_path):
+    """``loss=simba_v2``: the reward statistics are saved with each checkpoint and a resumed run
+    goes on from them: one running return per collected frame, none counted twice."""
+    def scaling_state():
+        latest = (tmp_path / "checkpoints" / "latest").read_text().strip()
+        state = torch.load(tmp_path / "checkpoints" / latest / "state.pt", weights_only=False)
+        return state["reward_scaling"]
+
+    train(tiny("dqn", tmp_path, "loss=simba_v2"), "dqn", BUILDERS["dqn"])
+    first = scaling_state()
+    assert first["count"].item() == pytest.approx(200 + 1e-4)
+    assert first["return_max"].item() > 1.0  # CartPole: +1 a step, returns beyond one reward
+    train(tiny("dqn", tmp_path, "loss=simba_v2", "collector.total_frames=300"), "dqn",
+          BUILDERS["dqn"])
+    assert scaling_state()["count"].item() == pytest.approx(300 + 1e-4)
+
+
 def test_same_seed_repeats(tmp_path):
     """Relaunching a command with the same seed repeats the run up to float rounding: CPU
     reductions are not bitwise repeatable across processes (about 1e-7 relative per op), and

@@ -1,0 +1,113 @@
+#!/usr/bin/env bash
+# The second study of docs/results.md ("Part two"): does a learned support remove the range
+# choice? Every support strategy against the ways the field picks a range today.
+#
+#   bash scripts/study2.sh [q1|q2|q3|export|report|all ...]     (default: all)
+#
+# q1: SAC on Hopper-v5 and Walker2d-v5, 30,000 frames: MSE; HL-Gauss on the grid [-10, 10],
+#     [-100, 100], [-1000, 1000] (the tuned oracle is its best cell per task); AHL-Gaussian,
+#     two-sided and DySEL started at [-1, 1], [-10, 10] and [-1000, 1000]; target-scaled,
+#     SimbaV2 reward scaling, running statistics.
+# q3: reward scale, training rewards x0.01, x1, x100 (env.reward_scale), no retuning: DQN on
+#     CartPole (with C51) and SAC on Pendulum, every method at its default start.
+# q2: DQN on MinAtar Breakout, SpaceInvaders and Asterix, 100,000 frames: two-sided, DySEL,
+#     AHL-Gaussian, SimbaV2 and the first study's methods.
+# export: copies every run's run.json and CSV scalars from study2/ into docs/study2/ (committed).
+# report: the figures and tables of docs/ part two from docs/study2/, written into
+#     docs/results.md's report blocks.
+#
+# Cells run in the order written here, each with all its seeds: the cells that answer a
+# question's claim first (in Q1 the two-sided support from every start, then the fixed grid). Every run is a resumable recipe run under
+# study2/<question>/: relaunching resumes the unfinished runs and skips the finished ones.
+# STUDY_JOBS (default 2) runs in parallel, one torch thread each; SEEDS (default 0,1,2,3,4),
+# Q1_ENVS (default Hopper-v5,Walker2d-v5) and Q2_GAMES (Breakout,SpaceInvaders,Asterix) narrow
+# a launch without touching finished runs.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+PY=.venv/bin/python
+export OMP_NUM_THREADS=1 RL_WARNINGS=${RL_WARNINGS:-False}
+JOBS=${STUDY_JOBS:-2}
+SEEDS=${SEEDS:-0,1,2,3,4}
+COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)
+
+q1() {
+  local env
+  for env in ${Q1_ENVS:-Hopper-v5 Walker2d-v5}; do
+    local budget=(
+      env=mujoco "env.name=$env" "seed=$SEEDS"
+      collector.total_frames=30000 collector.init_random_frames=2000 replay_buffer.size=30000
+      env.budget.cpu.log_every=500 env.budget.cpu.eval_every=5000
+      env.budget.cpu.checkpoint_every=10000 logger.eval_episodes=5 "network.hidden=[128,128]"
+      optim.batch_size=128 optim.updates_per_batch=25 hydra.sweep.dir=study2/q1
+    )
+    local half
+    for half in 1 10 1000; do  # the learned supports from each start; HL-Gauss on the grid
+      $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=two_sided \
+        "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
+    done
+    $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=mse
+    for half in 10 100 1000; do
+      $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=hl_gauss \
+        "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
+    done
+    for half in 1 10 1000; do
+      $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=ahl_gauss,dysel \
+        "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
+    done
+    $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=target_scaled,simba_v2,running_stats
+  done
+}
+
+q3() {
+  local scale
+  for scale in 1 100 0.01; do
+    $PY -m recipes.dqn "${COMMON[@]}" env=cartpole "env.reward_scale=$scale" "tag=_x$scale" \
+      loss=mse,c51,hl_gauss,ahl_gauss,two_sided,dysel,target_scaled,simba_v2,running_stats \
+      "seed=$SEEDS" collector.total_frames=12000 env.budget.cpu.eval_every=3000 \
+      env.budget.cpu.checkpoint_every=6000 logger.eval_episodes=5 hydra.sweep.dir=study2/q3
+  done
+  for scale in 1 100 0.01; do
+    $PY -m recipes.sac "${COMMON[@]}" env=pendulum "env.reward_scale=$scale" "tag=_x$scale" \
+      loss=mse,hl_gauss,ahl_gauss,two_sided,dysel,target_scaled,simba_v2,running_stats \
+      "seed=$SEEDS" collector.total_frames=10000 "network.hidden=[128,128]" \
+      optim.batch_size=128 env.budget.cpu.eval_every=2500 env.budget.cpu.checkpoint_every=5000 \
+      logger.eval_episodes=5 hydra.sweep.dir=study2/q3
+  done
+}
+
+q2() {
+  $PY -m recipes.dqn "${COMMON[@]}" env=minatar "env.name=${Q2_GAMES:-Breakout,SpaceInvaders,Asterix}" \
+    loss=two_sided,dysel,ahl_gauss,simba_v2,mse,c51,hl_gauss,target_scaled "seed=$SEEDS" \
+    collector.total_frames=100000 collector.init_random_frames=2000 \
+    env.budget.cpu.eps_decay_frames=20000 replay_buffer.size=100000 env.budget.cpu.log_every=2000 \
+    env.budget.cpu.eval_every=10000 env.budget.cpu.checkpoint_every=25000 hydra.sweep.dir=study2/q2
+}
+
+export_logs() {
+  [ -d study2 ] || return 0
+  find study2 -name run.json | while read -r info; do
+    run=$(dirname "$info")
+    [ -d "$run/logs/scalars" ] || continue
+    dest="docs/study2/${run#study2/}"
+    mkdir -p "$dest/logs"
+    cp "$info" "$dest/"
+    rm -rf "$dest/logs/scalars"
+    cp -r "$run/logs/scalars" "$dest/logs/"
+  done
+}
+
+report() {
+  $PY -m analysis.study2_report docs/study2 --out docs --results docs/results.md
+}
+
+steps=("$@")
+[ ${#steps[@]} -eq 0 ] && steps=(all)
+[ "${steps[*]}" = all ] && steps=(q1 q3 q2 export report)
+for step in "${steps[@]}"; do
+  case "$step" in
+    q1|q2|q3|report) "$step" ;;
+    export) export_logs ;;
+    *) echo "unknown step '$step': expected q1, q2, q3, export, report or all" >&2; exit 2 ;;
+  esac
+done
