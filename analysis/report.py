@@ -184,9 +184,15 @@ def final_table(tasks, rng) -> str:
     return "\n".join(lines) + "\n"
 
 
-def make_report(roots: list[Path], out: Path, seed: int = 0) -> list[Path]:
-    """Write the plots and the table for the runs under ``roots`` into ``out``."""
-    groups = find_runs(roots)
+def make_report(
+    roots: list[Path],
+    out: Path,
+    seed: int = 0,
+    groups: dict[tuple[str, str, str], list[Path]] | None = None,
+) -> list[Path]:
+    """Write the plots and the table for the runs under ``roots`` (or the runs of ``groups``,
+    as :func:`find_runs` returns them) into ``out``."""
+    groups = find_runs(roots) if groups is None else groups
     if not groups:
         raise SystemExit(f"no runs (directories with run.json) under {', '.join(map(str, roots))}")
     out.mkdir(parents=True, exist_ok=True)

@@ -252,19 +252,19 @@ BLOCKS = (
 )
 # how Q4 tells a question's AHL cells from another's on the same task
 CELL_SUFFIX = {"q2_long": " (100k frames)"}
-_BLOCK = re.compile(r"(<!-- report:(\w+) -->\n)(.*?)(<!-- /report:\2 -->)", re.S)
-
-
-def fill_blocks(page: str, tables: dict[str, str]) -> str:
-    """Replace each ``<!-- report:NAME -->`` ... ``<!-- /report:NAME -->`` block of ``page``
-    by ``tables[NAME]``; a NAME the report did not make raises ValueError naming those it did."""
-    unknown = sorted({m.group(2) for m in _BLOCK.finditer(page)} - tables.keys())
+def fill_blocks(page: str, tables: dict[str, str], marker: str = "report") -> str:
+    """Replace each ``<!-- MARKER:NAME -->`` ... ``<!-- /MARKER:NAME -->`` block of ``page``
+    by ``tables[NAME]``; a NAME the report did not make raises ValueError naming those it did.
+    Each study's report owns one marker (``report``: the first study, ``report2``: the
+    second), so the two fill one page without touching each other's blocks."""
+    block = re.compile(rf"(<!-- {marker}:(\w+) -->\n)(.*?)(<!-- /{marker}:\2 -->)", re.S)
+    unknown = sorted({m.group(2) for m in block.finditer(page)} - tables.keys())
     if unknown:
         raise ValueError(
-            f"results page has report blocks {unknown} that the logs do not give; "
+            f"results page has {marker} blocks {unknown} that the logs do not give; "
             f"accepted: {sorted(tables)}"
         )
-    return _BLOCK.sub(lambda m: m.group(1) + tables[m.group(2)] + m.group(4), page)
+    return block.sub(lambda m: m.group(1) + tables[m.group(2)] + m.group(4), page)
 
 
 def main() -> None:

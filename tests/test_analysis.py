@@ -121,3 +121,106 @@ def test_study_dynamics_keeps_two_questions_cells_on_one_task_apart(tmp_path):
     table = study_report.dynamics_table(cells)
     assert "| ahl_gauss | 1 | 1 -> 2 |" in table
     assert "| ahl_gauss (100k frames) | 1 | 1 -> 3 |" in table
+
+
+def _study2_run(root: Path, env: str, label: str, seed: int, final: float, *, total: int = 2000,
+                last: int = 2000, interval=(-10.0, 10.0), targets=(0.0, 5.0), v_max=None):
+    """A run of the second study: run.json as the recipes write it, evaluations at 1000 and
+    ``last`` frames (first 0, then ``final``), and the support and target logs."""
+    run = root / env / label / f"seed{seed}"
+    for d in ("eval", "train"):
+        (run / "logs" / "scalars" / d).mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({
+        "algo": "sac", "env": env, "loss": label.split("_pm")[0], "label": label, "seed": seed,
+        "config": {"collector": {"total_frames": total}}}))
+    scalars = run / "logs" / "scalars"
+    (scalars / "eval" / "return.csv").write_text(f"1000,0.0\n{last},{final}\n")
+    highs = v_max or [interval[1]] * 2
+    steps = [1000 * (i + 1) for i in range(len(highs))]
+    series = {"v_min": [interval[0]] * len(highs), "v_max": highs,
+              "target_min": [targets[0]] * len(highs), "target_max": [targets[1]] * len(highs),
+              "projection_error": [1.0] * len(highs)}
+    for name, values in series.items():
+        (scalars / "train" / f"{name}.csv").write_text(
+            "".join(f"{s},{v}\n" for s, v in zip(steps, values, strict=True)))
+
+
+def test_study2_counts_only_complete_runs(tmp_path):
+    from analysis import study2_report
+
+    _study2_run(tmp_path, "A", "mse", 0, 1.0)
+    _study2_run(tmp_path, "A", "mse", 1, 1.0, last=1500)  # killed before its last evaluation
+    groups, unfinished = study2_report.complete(report.find_runs([tmp_path]))
+    assert [len(v) for v in groups.values()] == [1]
+    assert [p.name for p in unfinished] == ["seed1"]
+
+
+def test_study2_support_measures_hand_worked(tmp_path):
+    """Interval [-10, 10], targets [0, 5]: a quarter of the width lies inside the targets' range
+    and the width is 4x the range. v_max logged 1, 5, 4, 4.5, 3 moved back twice (5 -> 4 and
+    4.5 -> 3), by 2.5 in all, with v_min at 0 and a final width of 3: 2.5 / 3 widths."""
+    from analysis import study2_report
+
+    _study2_run(tmp_path, "A", "two_sided_pm1", 0, 1.0)
+    run = tmp_path / "A" / "two_sided_pm1" / "seed0"
+    frames, inside = study2_report.inside_fraction(run)
+    np.testing.assert_allclose(inside, [0.25, 0.25])
+    assert study2_report.width_ratio(run) == pytest.approx(4.0)
+    v_max = np.array([1.0, 5.0, 4.0, 4.5, 3.0])
+    times, distance = study2_report.moves_back(v_max, -1, v_max - 0.0)
+    assert (times, distance) == (2, pytest.approx(2.5 / 3.0))
+    assert study2_report.moves_back(v_max, +1, v_max)[0] == 2  # as a lower end: 1->5, 4->4.5
+
+
+def test_study2_oracle_and_iqm_against_hand_computation(tmp_path):
+    """The oracle takes per task the grid cell of the best mean score; rliable's IQM of a
+    runs x tasks matrix equals the 25%-trimmed mean of its entries."""
+    from scipy.stats import trim_mean
+
+    from analysis import study2_report
+
+    finals = {"hl_gauss_pm10": {"A": [10, 20], "B": [90, 100]},
+              "hl_gauss_pm1000": {"A": [30, 40], "B": [0, 10]},
+              "two_sided_pm1": {"A": [35, 5], "B": [80, 100]}}
+    for label, per_env in finals.items():
+        for env, values in per_env.items():
+            for seed, v in enumerate(values):
+                _study2_run(tmp_path, env, label, seed, float(v))
+    scores = study2_report.score_matrices(report.find_runs([tmp_path]))
+    tasks = ["sac/A", "sac/B"]
+    x, chosen = study2_report.oracle(scores, tasks)
+    assert chosen == "A: hl_gauss_pm1000; B: hl_gauss_pm10"
+    np.testing.assert_allclose(x, [[0.75, 0.9], [1.0, 1.0]])  # A: /40, B: /100 (first evals 0)
+    table = study2_report.aggregate_table(
+        {"two_sided_pm1": study2_report.as_matrix(scores["two_sided_pm1"], tasks)})
+    expected = trim_mean([35 / 40, 5 / 40, 0.8, 1.0], 0.25)
+    assert f"| two_sided_pm1 | 2 x 2 | {expected:.2f} [" in table
+
+
+def test_study2_report_is_byte_identical_when_rerun(tmp_path):
+    """The whole report from logs, twice: the same figures and tables to the byte, and the
+    results page's report2 blocks filled without touching part one's report blocks."""
+    import subprocess
+    import sys
+
+    logs = tmp_path / "logs" / "q1"
+    for seed in range(3):
+        for label, final in (("mse", 100.0), ("hl_gauss_pm10", 50.0 + seed),
+                             ("hl_gauss_pm1000", 80.0 + seed), ("two_sided_pm1", 90.0 - seed)):
+            for env in ("Hopper-v5", "Walker2d-v5"):
+                _study2_run(logs, env, label, seed, final + 10 * seed, v_max=[1.0, 6.0, 5.0])
+    page = tmp_path / "results.md"
+    page.write_text("<!-- report:q1_tasks -->\nold\n<!-- /report:q1_tasks -->\n"
+                    "<!-- report2:q1_claim -->\n<!-- /report2:q1_claim -->\n")
+    outputs = []
+    for k in range(2):
+        out = tmp_path / f"out{k}"
+        subprocess.run([sys.executable, "-m", "analysis.study2_report", str(tmp_path / "logs"),
+                        "--out", str(out), "--results", str(page), "--reps", "100"], check=True,
+                       capture_output=True, cwd=Path(__file__).resolve().parents[1])
+        files = sorted(p for p in out.rglob("*") if p.is_file())
+        outputs.append({p.relative_to(out): p.read_bytes() for p in files})
+    assert outputs[0] == outputs[1]
+    assert Path("figures/study2/q1/profiles.png") in outputs[0]
+    text = page.read_text()
+    assert "old" in text and "two_sided_pm1" in text and "Oracle" in text

@@ -1,0 +1,369 @@
+"""Figures and tables of the second study (docs/results.md, part two) from the committed logs.
+
+    .venv/bin/python -m analysis.study2_report docs/study2 --out docs --results docs/results.md
+
+``docs/study2/q1`` (SAC, initial intervals), ``q2`` (DQN on MinAtar) and ``q3`` (reward scales,
+DQN CartPole and SAC Pendulum) hold one directory per run with its ``run.json`` and CSV scalars
+(``scripts/study2.sh export``). Only complete runs count (their last evaluation at the run's
+``collector.total_frames``); the others are listed, not scored. Statistics are rliable's
+(Agarwal et al. 2021, "Deep RL at the Edge of the Statistical Precipice"): the IQM and mean of
+normalised scores with 95% stratified bootstrap intervals (seeds resampled within each task),
+performance profiles, and the probability of improvement. Scores are normalised as in part one
+(:func:`analysis.study_report.normalised_scores`: D4RL's random and expert returns on MuJoCo,
+otherwise the untrained policies' mean return and the task's best final return).
+
+Under ``--out/figures/study2/<question>/`` this writes :mod:`analysis.report`'s learning curves
+with bands, interval and projection-error plots and per-task table, and the profiles; with
+``--results`` it fills the ``<!-- report2:NAME -->`` blocks of the page (``BLOCKS``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from rliable import library as rly  # noqa: E402
+from rliable import metrics  # noqa: E402
+
+from analysis.report import _figure, _finish_panel, _save, curves, find_runs, make_report  # noqa: E402
+from analysis.study_report import _fmt, _split_tag, fill_blocks, normalised_scores  # noqa: E402
+
+REPS = 2000  # bootstrap resamples (--reps)
+MARKER = "report2"
+QUESTIONS = {
+    "q1": "Q1: SAC, the initial interval",
+    "q2": "Q2: DQN on MinAtar, 100,000 frames",
+    "q3": "Q3: reward scale",
+}
+LEARNED = ("two_sided", "ahl_gauss", "dysel")  # the supports that learn their interval
+# every method whose interval moves with the targets or rewards (Q4, Q5)
+MOVING = (*LEARNED, "target_scaled", "running_stats", "reward_range", "reward_norm")
+GRID = "hl_gauss_pm"  # Q1's fixed-interval grid: the tuned oracle is its best cell per task
+BLOCKS = (
+    "q1_tasks", "q1_aggregate", "q1_claim", "q2_tasks", "q2_aggregate", "q3_tasks",
+    "q3_aggregate", "q4_bins", "q5_dynamics", "runs",
+)
+
+
+Groups = dict[tuple[str, str, str], list[Path]]
+
+
+def _info(run: Path) -> dict:
+    return json.loads((run / "run.json").read_text())
+
+
+def _final_frame(run: Path) -> int | None:
+    path = run / "logs" / "scalars" / "eval" / "return.csv"
+    if not path.is_file():
+        return None
+    rows = [line for line in path.read_text().splitlines() if line.strip()]
+    return int(float(rows[-1].split(",")[0])) if rows else None
+
+
+def complete(groups: Groups) -> tuple[Groups, list[Path]]:
+    """The runs that reached their ``collector.total_frames``, and the others."""
+    done: Groups = defaultdict(list)
+    unfinished = []
+    for key, runs in groups.items():
+        for run in runs:
+            total = int(_info(run)["config"]["collector"]["total_frames"])
+            last = _final_frame(run)
+            (done[key].append(run) if last is not None and last >= total else
+             unfinished.append(run))
+    return dict(done), unfinished
+
+
+def score_matrices(groups: Groups) -> dict[str, dict[str, np.ndarray]]:
+    """method -> task -> normalised final scores, ordered by seed (see ``normalised_scores``)."""
+    ordered = {k: sorted(v, key=lambda r: _info(r)["seed"]) for k, v in groups.items()}
+    return normalised_scores(ordered)
+
+
+def as_matrix(per_task: dict[str, np.ndarray], tasks: list[str]) -> np.ndarray | None:
+    """``runs x tasks`` for rliable: the first ``n`` seeds of every task, ``n`` the fewest a task
+    has (``None`` when a task has none)."""
+    if any(t not in per_task or not len(per_task[t]) for t in tasks):
+        return None
+    n = min(len(per_task[t]) for t in tasks)
+    return np.stack([per_task[t][:n] for t in tasks], axis=1)
+
+
+def _iqm_mean(x: np.ndarray) -> np.ndarray:
+    return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])
+
+
+def interval_estimates(matrices: dict[str, np.ndarray], func, reps: int = REPS, seed: int = 0):
+    """rliable's point estimates and stratified-bootstrap 95% intervals; seeded, so the report
+    is byte-identical (rliable's bootstrap draws from NumPy's global generator)."""
+    np.random.seed(seed)
+    return rly.get_interval_estimates(matrices, func, reps=reps)
+
+
+def aggregate_table(matrices: dict[str, np.ndarray], reps: int = REPS) -> str:
+    points, cis = interval_estimates(matrices, _iqm_mean, reps)
+    lines = [
+        "| method | runs x tasks | IQM [95% CI] | mean [95% CI] |",
+        "| --- | ---: | ---: | ---: |",
+    ]
+    for m in sorted(points, key=lambda k: -points[k][0]):
+        x = matrices[m]
+        lines.append(
+            f"| {m} | {x.shape[0]} x {x.shape[1]} | {_fmt(points[m][0], *cis[m][:, 0])} | "
+            f"{_fmt(points[m][1], *cis[m][:, 1])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def oracle(scores: dict[str, dict[str, np.ndarray]], tasks: list[str]) -> tuple[np.ndarray, str]:
+    """The tuned oracle: per task the grid cell (``hl_gauss_pm*``) of the highest mean score,
+    chosen on the same runs it is scored on (an optimistic oracle)."""
+    chosen, columns = [], []
+    for t in tasks:
+        cells = {m: s[t] for m, s in scores.items() if m.startswith(GRID) and t in s}
+        best = max(sorted(cells), key=lambda m: cells[m].mean())
+        chosen.append(f"{t.split('/', 1)[1]}: {best}")
+        columns.append(cells[best])
+    n = min(len(c) for c in columns)
+    return np.stack([c[:n] for c in columns], axis=1), "; ".join(chosen)
+
+
+def _final(run: Path, name: str) -> float | None:
+    c = curves([run], name)
+    return None if c is None else float(c[1][0, -1])
+
+
+def width_ratio(run: Path) -> float | None:
+    """Final support width over the range of the last logged batch of targets."""
+    vals = [_final(run, f"train/{k}") for k in ("v_min", "v_max", "target_min", "target_max")]
+    if any(v is None for v in vals):
+        return None
+    v_min, v_max, t_min, t_max = vals
+    return (v_max - v_min) / max(t_max - t_min, 1e-12)
+
+
+def claim_table(groups: Groups, scores, tasks: list[str], reps: int = REPS) -> str:
+    """Q1's claim, per learned support and start: its IQM against the oracle's interval, the
+    probability that it beats the oracle, and its final width over the targets' range."""
+    if not all(any(m.startswith(GRID) and t in s for m, s in scores.items()) for t in tasks):
+        return "(the HL-Gauss grid has no complete cell on some task yet)\n"
+    oracle_x, chosen = oracle(scores, tasks)
+    cells = sorted(m for m in scores if m.split("_pm")[0] in LEARNED)
+    matrices = {m: x for m in cells if (x := as_matrix(scores[m], tasks)) is not None}
+    points, cis = interval_estimates({**matrices, "oracle": oracle_x}, _iqm_mean, reps)
+    pairs = {m: (x, oracle_x) for m, x in matrices.items()}
+    p_points, p_cis = interval_estimates(pairs, metrics.probability_of_improvement, reps)
+    lo, hi = cis["oracle"][:, 0]
+    lines = [
+        f"Oracle (best HL-Gauss grid cell per task, chosen on these runs): {chosen}; its IQM "
+        f"{_fmt(points['oracle'][0], lo, hi)}.",
+        "",
+        "| cell | IQM [95% CI] | IQM >= lower end of the oracle's CI | P(cell > oracle) [95% CI] | "
+        "final width / targets' range: median (max) over runs |",
+        "| --- | ---: | :---: | ---: | ---: |",
+    ]
+    for m in cells:
+        if m not in matrices:
+            continue
+        ratios = [
+            r for (_, _, label), runs in groups.items() if label == m for run in runs
+            if (r := width_ratio(run)) is not None
+        ]
+        within = "yes" if points[m][0] >= lo else "no"
+        ratio = f"{np.median(ratios):.2f} ({max(ratios):.2f})" if ratios else "-"
+        lines.append(
+            f"| {m} | {_fmt(points[m][0], *cis[m][:, 0])} | {within} | "
+            f"{_fmt(float(p_points[m]), *np.ravel(p_cis[m]))} | {ratio} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_profiles(
+    matrices: dict[str, np.ndarray], path: Path, title: str, reps: int = REPS
+) -> None:
+    """rliable's performance profiles (fraction of runs above each normalised score)."""
+    taus = np.linspace(-0.25, 1.25, 31)
+    np.random.seed(0)
+    profiles, cis = rly.create_performance_profile(matrices, taus, reps=reps)
+    fig, axes = _figure(1, height=4.2)
+    ax = axes[0]
+    for i, m in enumerate(sorted(matrices)):
+        color = f"C{i % 10}"
+        ls = "-" if i < 10 else "--"
+        ax.plot(taus, profiles[m], color=color, ls=ls,
+                label=f"{m} (n={matrices[m].shape[0]}x{matrices[m].shape[1]})")
+        ax.fill_between(taus, cis[m][0], cis[m][1], color=color, alpha=0.15)
+    _finish_panel(ax, title, "fraction of runs with score > tau", 6)
+    ax.set_xlabel("normalised score tau")
+    fig.set_size_inches(7.5, 4.8)
+    _save(fig, path)
+
+
+def inside_fraction(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """Frames and the fraction of the support's width inside the logged targets' range."""
+    series = [curves([run], f"train/{k}") for k in ("v_min", "v_max", "target_min", "target_max")]
+    if any(s is None for s in series):
+        return None
+    grid = series[0][0]
+    v_min, v_max, t_min, t_max = (np.interp(grid, s[0], s[1][0]) for s in series)
+    inside = np.clip(np.minimum(v_max, t_max) - np.maximum(v_min, t_min), 0.0, None)
+    return grid, inside / np.maximum(v_max - v_min, 1e-12)
+
+
+def bins_table(groups: Groups) -> str:
+    lines = [
+        "| algorithm | environment | method | runs | width inside the targets' range: mean "
+        "over training | at the end |",
+        "| --- | --- | --- | ---: | ---: | ---: |",
+    ]
+    for (algo, env, label), runs in sorted(groups.items()):
+        fr = [f for f in (inside_fraction(r) for r in runs) if f is not None]
+        if not fr:
+            continue
+        lines.append(
+            f"| {algo} | {env} | {label} | {len(fr)} | "
+            f"{100 * np.mean([f[1].mean() for f in fr]):.1f}% | "
+            f"{100 * np.mean([f[1][-1] for f in fr]):.1f}% |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_inside(groups: Groups, path: Path) -> None:
+    by_task: dict[tuple[str, str], Groups] = defaultdict(dict)
+    for key, runs in sorted(groups.items()):
+        by_task[key[:2]][key] = runs
+    fig, axes = _figure(len(by_task))
+    for ax, ((algo, env), cells) in zip(axes, by_task.items(), strict=False):
+        for i, ((_, _, label), runs) in enumerate(cells.items()):
+            fr = [f for f in (inside_fraction(r) for r in runs) if f is not None]
+            if not fr:
+                continue
+            n = min(len(f[0]) for f in fr)
+            y = np.stack([f[1][:n] for f in fr])
+            ax.plot(fr[0][0][:n], y.mean(0), color=f"C{i % 10}", label=f"{label} (n={len(fr)})")
+            ax.fill_between(fr[0][0][:n], y.min(0), y.max(0), color=f"C{i % 10}", alpha=0.15)
+        ax.set_ylim(0, 1.05)
+        _finish_panel(ax, f"{algo.upper()} on {env}", "width inside targets' range (band: "
+                      "min-max)", 6)
+    _save(fig, path)
+
+
+def moves_back(values: np.ndarray, inward: int, width: np.ndarray, tol: float = 1e-3):
+    """How often and how far one end moved back: the logged steps where it moved ``inward``
+    (+1 for v_min, -1 for v_max) by more than ``tol`` of the width, and the total distance of
+    those moves in final widths."""
+    step = inward * np.diff(values)
+    back = step > tol * width[1:]
+    return int(back.sum()), float(step[back].sum() / max(width[-1], 1e-12))
+
+
+def dynamics_table(groups: Groups) -> str:
+    lines = [
+        "| algorithm | environment | cell | runs | interval at the end (mean) | projection "
+        "error: peak -> final | v_min moved back: times, distance | v_max moved back: times, "
+        "distance |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for (algo, env, label), runs in sorted(groups.items()):
+        lo, hi = curves(runs, "train/v_min"), curves(runs, "train/v_max")
+        err = curves(runs, "train/projection_error")
+        if lo is None or hi is None or err is None:
+            continue
+        width = hi[1] - lo[1]
+        down = [moves_back(lo[1][i], +1, width[i]) for i in range(len(runs))]
+        up = [moves_back(hi[1][i], -1, width[i]) for i in range(len(runs))]
+        mean_err = err[1].mean(0)
+        lines.append(
+            f"| {algo} | {env} | {label} | {len(runs)} | [{lo[1][:, -1].mean():.3g}, "
+            f"{hi[1][:, -1].mean():.3g}] | {mean_err.max():.3g} -> {mean_err[-1]:.3g} | "
+            f"{np.mean([d[0] for d in down]):.1f}, {np.mean([d[1] for d in down]):.2f} | "
+            f"{np.mean([u[0] for u in up]):.1f}, {np.mean([u[1] for u in up]):.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _moving(groups: Groups) -> Groups:
+    return {k: v for k, v in groups.items() if _split_tag(k[2].split("_pm")[0])[0] in MOVING}
+
+
+def question(
+    name: str, groups: Groups, figures: Path, named: dict[str, str], reps: int = REPS
+) -> None:
+    """Figures and tables of one question (its complete runs in ``groups``)."""
+    out = figures / name
+    make_report([], out, groups=groups)
+    named[f"{name}_tasks"] = (out / "results.md").read_text()
+    if name == "q3":  # one task per environment and reward scale
+        groups = {(a, f"{e} x{_split_tag(label)[1][1:]}", _split_tag(label)[0]): runs
+                  for (a, e, label), runs in groups.items()}
+    scores = score_matrices(groups)
+    tasks = sorted({t for s in scores.values() for t in s})
+    matrices = {m: x for m, s in scores.items() if (x := as_matrix(s, tasks)) is not None}
+    named[f"{name}_aggregate"] = aggregate_table(matrices, reps)
+    plot_profiles(matrices, out / "profiles.png", f"{QUESTIONS[name]} ({len(tasks)} tasks)",
+                  reps)
+    if name == "q1":
+        named["q1_claim"] = claim_table(groups, scores, tasks, reps)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("logs", type=Path, help="the second study's logs (docs/study2)")
+    parser.add_argument("--out", type=Path, default=Path("docs"))
+    parser.add_argument("--results", type=Path, default=None,
+                        help="a page whose <!-- report2:NAME --> blocks get the tables")
+    parser.add_argument("--reps", type=int, default=REPS,
+                        help=f"bootstrap resamples per interval (default {REPS})")
+    args = parser.parse_args()
+    if args.reps < 100:
+        parser.error(f"--reps {args.reps}: must be at least 100 for a 95% interval")
+    if args.results is not None:
+        if not args.results.is_file():
+            parser.error(f"--results {args.results}: no such file")
+        try:  # a misspelt block fails before any work
+            fill_blocks(args.results.read_text(), dict.fromkeys(BLOCKS, ""), MARKER)
+        except ValueError as e:
+            parser.error(f"--results {args.results}: {e}")
+    figures = args.out / "figures" / "study2"
+    named = dict.fromkeys(BLOCKS, "(no complete runs yet)\n")
+    unfinished: list[Path] = []
+    counted = 0
+    moving: Groups = {}
+    for name in QUESTIONS:
+        root = args.logs / name
+        if not root.is_dir():
+            continue
+        groups, left = complete(find_runs([root]))
+        unfinished += left
+        counted += sum(map(len, groups.values()))
+        if groups:
+            question(name, groups, figures, named, args.reps)
+            moving.update(_moving(groups))
+    if moving:
+        (figures / "q4").mkdir(parents=True, exist_ok=True)
+        named["q4_bins"] = bins_table(moving)
+        plot_inside(moving, figures / "q4" / "inside_fraction.png")
+        named["q5_dynamics"] = dynamics_table(moving)
+    named["runs"] = (
+        f"{counted} complete runs; {len(unfinished)} unfinished (not scored)"
+        + "".join(f"\n- `{p.relative_to(args.logs)}`" for p in sorted(unfinished)) + "\n"
+    )
+    (figures).mkdir(parents=True, exist_ok=True)
+    (figures / "tables.md").write_text(
+        "".join(f"## {k}\n\n{v}\n" for k, v in named.items())
+    )
+    print(figures / "tables.md")
+    if args.results is not None:
+        args.results.write_text(fill_blocks(args.results.read_text(), named, MARKER))
+        print(args.results)
+    plt.close("all")
+
+
+if __name__ == "__main__":
+    main()
