@@ -177,6 +177,20 @@ class _CategoricalCriticMixin:
         values = {"v_min": diag["v_min"], "v_max": diag["v_max"]}
         return loss, summarise_diagnostics(values, per_target, target, finite, self.reduction)
 
+    def _ensemble_critic_loss(
+        self, tensordict: TensorDictBase, logits: Tensor, target: Tensor, weights: Tensor | None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """The critic loss of SAC and TD3: update the support on the ``target`` (with the first
+        critic's logits, for the strategies that use them: DySEL), then the cross-entropy of the
+        ``(num_critics, batch, num_bins)`` ``logits``, summed over the critics and reduced with
+        the priority ``weights``. Returns the loss and the diagnostics."""
+        self.support.update(
+            target, tensordict.get(("next", self.tensor_keys.reward)), logits=logits[0]
+        )
+        loss, diagnostics = self._cross_entropy(logits, target)
+        loss = self._reduce_loss(loss.sum(0), tensordict=tensordict, weights=weights)
+        return loss, diagnostics
+
     def _critic_module(self) -> tuple[nn.Module, TensorDictBase]:
         return self.qvalue_network, self.qvalue_network_params
 
@@ -481,12 +495,9 @@ class AHLGaussianSACLoss(_CategoricalCriticMixin, SACLoss):
         )
         logits = tensordict_expand.get(self.tensor_keys.state_action_value_logits)
         pred_val = tensordict_expand.get(self.tensor_keys.state_action_value).squeeze(-1)
-        # with the first critic's logits, for the strategies that use them (DySEL)
-        self.support.update(
-            target_value, tensordict.get(("next", self.tensor_keys.reward)), logits=logits[0]
+        loss_qval, diagnostics = self._ensemble_critic_loss(
+            tensordict, logits, target_value, weights
         )
-        loss_qval, diagnostics = self._cross_entropy(logits, target_value)
-        loss_qval = self._reduce_loss(loss_qval.sum(0), tensordict=tensordict, weights=weights)
         td_error = (pred_val - target_value).abs().detach().max(0)[0]
         td_error = torch.where(torch.isfinite(td_error), td_error, torch.zeros_like(td_error))
         # SACLoss.forward keeps only td_error of this metadata: the rest waits for forward
@@ -612,12 +623,9 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
         logits = current_td.get(self.tensor_keys.state_action_value_logits)
         current_qvalue = current_td.get(self.tensor_keys.state_action_value).squeeze(-1)
         target_value = self.value_estimator.value_estimate(tensordict).squeeze(-1)
-        # with the first critic's logits, for the strategies that use them (DySEL)
-        self.support.update(
-            target_value, tensordict.get(("next", self.tensor_keys.reward)), logits=logits[0]
+        loss_qval, diagnostics = self._ensemble_critic_loss(
+            tensordict, logits, target_value, weights
         )
-        loss_qval, diagnostics = self._cross_entropy(logits, target_value)
-        loss_qval = self._reduce_loss(loss_qval.sum(0), tensordict=tensordict, weights=weights)
         td_error = (current_qvalue - target_value).pow(2).detach()
         metadata = {
             "td_error": torch.where(torch.isfinite(td_error), td_error, torch.zeros_like(td_error)),

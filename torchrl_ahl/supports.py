@@ -66,13 +66,36 @@ def _check_positive(name: str, value: float) -> float:
     return value
 
 
-def _check_unit_interval(name: str, value: float, *, low_open: bool, high_open: bool) -> float:
+def _check_non_negative(name: str, value: float) -> float:
+    value = _check_finite(name, value)
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value}")
+    return value
+
+
+def _check_unit_interval(
+    name: str, value: float, *, low_open: bool = True, high_open: bool = False
+) -> float:
+    """``value`` as a float, checked to lie in the unit interval, by default ``(0, 1]`` (the
+    weight of a moving average, a rate)."""
     value = _check_finite(name, value)
     ok_low = value > 0 if low_open else value >= 0
     ok_high = value < 1 if high_open else value <= 1
     if not (ok_low and ok_high):
         interval = f"{'(' if low_open else '['}0, 1{')' if high_open else ']'}"
         raise ValueError(f"{name} must lie in {interval}, got {value}")
+    return value
+
+
+def _check_integer(name: str, value: int, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
     return value
 
 
@@ -116,13 +139,9 @@ class Support(nn.Module):
         symlog: bool = False,
     ) -> None:
         super().__init__()
-        if isinstance(num_bins, bool) or not isinstance(num_bins, int) or num_bins < 2:
-            raise ValueError(f"num_bins must be an integer >= 2, got {num_bins!r}")
+        self.num_bins = _check_integer("num_bins", num_bins, 2)
         self.sigma_ratio = _check_positive("sigma_ratio", sigma_ratio)
-        if encoding not in ENCODINGS:
-            raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
-        self.num_bins = num_bins
-        self.encoding = encoding
+        self.encoding = _check_choice("encoding", encoding, ENCODINGS)
         self.symlog = bool(symlog)
         # float64 constants (exact under .double()), each with a float32 working copy so that
         # the hot path casts nothing; see _constant
@@ -450,15 +469,11 @@ class AdaptiveSupport(IntervalSupport):
         symlog: bool = False,
     ) -> None:
         super().__init__(v_min, v_max, num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
-        if targets not in ("outside", "all"):
-            raise ValueError(f"targets must be one of ('outside', 'all'), got {targets!r}")
-        self.targets = targets
+        self.targets = _check_choice("targets", targets, ("outside", "all"))
         self.lr = _check_positive("lr", lr)
         self.max_grad = _check_positive("max_grad", max_grad)
         self.track_centre = bool(track_centre)
-        self.centre_momentum = _check_unit_interval(
-            "centre_momentum", centre_momentum, low_open=True, high_open=False
-        )
+        self.centre_momentum = _check_unit_interval("centre_momentum", centre_momentum)
         # constants of the closed-form gradient, in half-widths from the centre
         u = 2.0 * self._unit_edges - 1.0
         v = F.bin_centres(u)
@@ -643,6 +658,9 @@ def _check_gamma(gamma: float) -> float:
 class _RewardSupport(IntervalSupport):
     """A heuristic support computed from the rewards seen so far and the discount."""
 
+    # the running statistics of the rewards a strategy keeps: scalar buffers, 0 at the start
+    _reward_statistics: tuple[str, ...] = ()
+
     def __init__(
         self,
         v_min: float = -10.0,
@@ -656,11 +674,20 @@ class _RewardSupport(IntervalSupport):
     ) -> None:
         super().__init__(v_min, v_max, num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
         self.gamma = _check_gamma(gamma)
+        for name in self._reward_statistics:
+            self.register_buffer(name, torch.zeros(()))
 
-    def _rewards(self, reward: Tensor | None) -> Tensor:
+    def _update(
+        self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
+    ) -> None:
         if reward is None:
             raise ValueError(f"{type(self).__name__}.update needs the rewards (reward=None given)")
-        return reward
+        with torch.no_grad():
+            self._update_from_rewards(reward, accept)
+
+    def _update_from_rewards(self, reward: Tensor, accept: Tensor) -> None:
+        """Strategy-specific update from the batch's (finite) rewards, masked by ``accept``."""
+        raise NotImplementedError
 
 
 class RewardRangeSupport(_RewardSupport):
@@ -677,26 +704,19 @@ class RewardRangeSupport(_RewardSupport):
         gamma: discount, in [0, 1).
     """
 
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.register_buffer("reward_min", torch.zeros(()))
-        self.register_buffer("reward_max", torch.zeros(()))
+    _reward_statistics = ("reward_min", "reward_max")
 
-    def _update(
-        self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
-    ) -> None:
-        reward = self._rewards(reward)
-        with torch.no_grad():
-            low = torch.minimum(self.reward_min, reward.min())
-            high = torch.maximum(self.reward_max, reward.max())
-            self.reward_min.copy_(torch.where(accept, low, self.reward_min))
-            self.reward_max.copy_(torch.where(accept, high, self.reward_max))
-            seen = accept & (self.reward_max > self.reward_min)
-            self._set_interval(
-                self._to_space(self.reward_min / (1 - self.gamma)),
-                self._to_space(self.reward_max / (1 - self.gamma)),
-                seen,
-            )
+    def _update_from_rewards(self, reward: Tensor, accept: Tensor) -> None:
+        low = torch.minimum(self.reward_min, reward.min())
+        high = torch.maximum(self.reward_max, reward.max())
+        self.reward_min.copy_(torch.where(accept, low, self.reward_min))
+        self.reward_max.copy_(torch.where(accept, high, self.reward_max))
+        seen = accept & (self.reward_max > self.reward_min)
+        self._set_interval(
+            self._to_space(self.reward_min / (1 - self.gamma)),
+            self._to_space(self.reward_max / (1 - self.gamma)),
+            seen,
+        )
 
 
 class NormalisedRewardSupport(_RewardSupport):
@@ -713,19 +733,13 @@ class NormalisedRewardSupport(_RewardSupport):
         gamma: discount, in [0, 1).
     """
 
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.register_buffer("reward_scale", torch.zeros(()))
+    _reward_statistics = ("reward_scale",)
 
-    def _update(
-        self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
-    ) -> None:
-        reward = self._rewards(reward)
-        with torch.no_grad():
-            scale = torch.maximum(self.reward_scale, reward.abs().max())
-            self.reward_scale.copy_(torch.where(accept, scale, self.reward_scale))
-            half = self._to_space(self.reward_scale / (1 - self.gamma))
-            self._set_interval(-half, half, accept & (self.reward_scale > 0))
+    def _update_from_rewards(self, reward: Tensor, accept: Tensor) -> None:
+        scale = torch.maximum(self.reward_scale, reward.abs().max())
+        self.reward_scale.copy_(torch.where(accept, scale, self.reward_scale))
+        half = self._to_space(self.reward_scale / (1 - self.gamma))
+        self._set_interval(-half, half, accept & (self.reward_scale > 0))
 
 
 class RunningStatsSupport(IntervalSupport):
@@ -756,7 +770,7 @@ class RunningStatsSupport(IntervalSupport):
     ) -> None:
         super().__init__(v_min, v_max, num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
         self.k = _check_positive("k", k)
-        self.momentum = _check_unit_interval("momentum", momentum, low_open=True, high_open=False)
+        self.momentum = _check_unit_interval("momentum", momentum)
         self.register_buffer("target_mean", torch.zeros(()))
         self.register_buffer("target_sq_mean", torch.zeros(()))
         self.register_buffer("initialised", torch.zeros((), dtype=torch.bool))
@@ -877,18 +891,10 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
         self.coverage = _check_finite("coverage", coverage)
         if not 0.5 < self.coverage < 1.0:
             raise ValueError(f"coverage must lie in (0.5, 1), got {coverage}")
-        self.grow_rate = _check_unit_interval(
-            "grow_rate", grow_rate, low_open=True, high_open=False
-        )
-        self.shrink_rate = _check_unit_interval(
-            "shrink_rate", shrink_rate, low_open=True, high_open=False
-        )
-        self.shrink_slack = _check_unit_interval(
-            "shrink_slack", shrink_slack, low_open=True, high_open=True
-        )
-        if isinstance(patience, bool) or not isinstance(patience, int) or patience < 1:
-            raise ValueError(f"patience must be an integer >= 1, got {patience!r}")
-        self.patience = patience
+        self.grow_rate = _check_unit_interval("grow_rate", grow_rate)
+        self.shrink_rate = _check_unit_interval("shrink_rate", shrink_rate)
+        self.shrink_slack = _check_unit_interval("shrink_slack", shrink_slack, high_open=True)
+        self.patience = _check_integer("patience", patience, 1)
         # in bins of the current interval
         self.margin = max(1.0, self.sigma_ratio * NormalDist().inv_cdf(self.coverage))
         if 2.0 * self.margin >= num_bins:
@@ -1070,12 +1076,10 @@ class DySELSupport(IntervalSupport):
             )
         super().__init__(v_min, v_max, num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
         self.alpha = _check_positive("alpha", alpha)
-        self.epsilon = _check_unit_interval("epsilon", epsilon, low_open=True, high_open=True)
+        self.epsilon = _check_unit_interval("epsilon", epsilon, high_open=True)
         self.lr = _check_positive("lr", lr)
         self.dual_lr = _check_positive("dual_lr", dual_lr)
-        initial_lambda = _check_finite("initial_lambda", initial_lambda)
-        if initial_lambda < 0:
-            raise ValueError(f"initial_lambda must be >= 0, got {initial_lambda}")
+        initial_lambda = _check_non_negative("initial_lambda", initial_lambda)
         self.grad_sigmas = _check_positive("grad_sigmas", grad_sigmas)
         self.betas = (0.9, 0.999)
         self.adam_eps = 1e-8
