@@ -24,30 +24,15 @@ from collections.abc import Callable
 import pytest
 import torch
 import torch._dynamo
-from nets import sac_actor
+from nets import categorical_critic, dqn_actor, mlp, plain_critic, sac_actor, td3_actor, transitions
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 from torch import nn
 from torch._dynamo.utils import counters
-from torchrl.data import Bounded, OneHot
-from torchrl.modules import MLP, Actor, DistributionalQValueActor, QValueActor
+from torchrl.data import OneHot
+from torchrl.modules import DistributionalQValueActor, QValueActor
 
-from torchrl_ahl import (
-    AdaptiveSupport,
-    AHLGaussianDQNLoss,
-    AHLGaussianSACLoss,
-    AHLGaussianTD3Loss,
-    CategoricalQValueActor,
-    CategoricalQValueCritic,
-    DySELSupport,
-    FixedSupport,
-    NormalisedRewardSupport,
-    RewardRangeSupport,
-    RunningStatsSupport,
-    Support,
-    TargetScaledSupport,
-    TwoSidedAdaptiveSupport,
-)
+from torchrl_ahl import AHLGaussianDQNLoss, AHLGaussianSACLoss, AHLGaussianTD3Loss, Support
+from torchrl_ahl import supports as S
 from torchrl_ahl.baselines import C51DQNLoss, MSEDQNLoss, MSESACLoss, MSETD3Loss
 
 B, OBS, ACT, N_ACTIONS, BINS, HIDDEN = 16, 3, 2, 3, 11, 8
@@ -55,17 +40,17 @@ STEPS = 3  # compiled updates after the eager warm-up
 BACKEND = "aot_eager"
 
 SUPPORTS: dict[str, Callable[[], Support]] = {
-    "fixed": lambda: FixedSupport(-10.0, 10.0, BINS),
-    "adaptive": lambda: AdaptiveSupport(-1.0, 1.0, BINS, lr=0.05),
-    "adaptive_outside": lambda: AdaptiveSupport(-1.0, 1.0, BINS, lr=0.05, targets="outside"),
-    "two_sided": lambda: TwoSidedAdaptiveSupport(-1.0, 1.0, BINS),
-    "dysel": lambda: DySELSupport(-1.0, 1.0, BINS, lr=0.05),
-    "target_scaled": lambda: TargetScaledSupport(-1.0, 1.0, BINS),
-    "reward_range": lambda: RewardRangeSupport(-1.0, 1.0, BINS),
-    "normalised_reward": lambda: NormalisedRewardSupport(-1.0, 1.0, BINS),
-    "running_stats": lambda: RunningStatsSupport(-1.0, 1.0, BINS, momentum=0.5),
+    "fixed": lambda: S.FixedSupport(-10.0, 10.0, BINS),
+    "adaptive": lambda: S.AdaptiveSupport(-1.0, 1.0, BINS, lr=0.05),
+    "adaptive_outside": lambda: S.AdaptiveSupport(-1.0, 1.0, BINS, lr=0.05, targets="outside"),
+    "two_sided": lambda: S.TwoSidedAdaptiveSupport(-1.0, 1.0, BINS),
+    "dysel": lambda: S.DySELSupport(-1.0, 1.0, BINS, lr=0.05),
+    "target_scaled": lambda: S.TargetScaledSupport(-1.0, 1.0, BINS),
+    "reward_range": lambda: S.RewardRangeSupport(-1.0, 1.0, BINS),
+    "normalised_reward": lambda: S.NormalisedRewardSupport(-1.0, 1.0, BINS),
+    "running_stats": lambda: S.RunningStatsSupport(-1.0, 1.0, BINS, momentum=0.5),
     # the other branches of the encoding and of AdaptiveSupport's update, in one case
-    "two_hot_symlog_centre": lambda: AdaptiveSupport(
+    "two_hot_symlog_centre": lambda: S.AdaptiveSupport(
         -1.0, 1.0, BINS, lr=0.05, encoding="two_hot", symlog=True, track_centre=True
     ),
 }
@@ -81,36 +66,27 @@ def _batch(step: int, discrete: bool) -> TensorDict:
     else:
         action = torch.rand(B, ACT, generator=gen) * 2 - 1
     terminated = torch.rand(B, 1, generator=gen) < 0.25
-    return TensorDict(
-        {
-            "observation": torch.randn(B, OBS, generator=gen),
-            "action": action,
-            "next": {
-                "observation": torch.randn(B, OBS, generator=gen),
-                "reward": torch.randn(B, 1, generator=gen) * 3.0 * (step + 1),
-                "done": terminated.clone(),
-                "terminated": terminated,
-            },
-        },
-        [B],
+    return transitions(
+        action,
+        OBS,
+        gen,
+        reward_scale=3.0 * (step + 1),
+        done=terminated.clone(),
+        terminated=terminated,
     )
 
 
-def _mlp(in_features: int, out_features: int) -> MLP:
-    return MLP(in_features=in_features, out_features=out_features, num_cells=[HIDDEN])
-
-
 def _dqn(support: Support | None) -> nn.Module:
-    spec = OneHot(N_ACTIONS)
     if support is None:
-        actor = QValueActor(_mlp(OBS, N_ACTIONS), spec=spec)
+        spec = OneHot(N_ACTIONS)
+        actor = QValueActor(mlp(OBS, N_ACTIONS, HIDDEN), spec=spec)
         return MSEDQNLoss(actor, action_space=spec, delay_value=True)
-    actor = CategoricalQValueActor(_mlp(OBS, N_ACTIONS * BINS), support, spec)
+    actor, spec = dqn_actor(support, OBS, N_ACTIONS, HIDDEN)
     return AHLGaussianDQNLoss(actor, action_space=spec, delay_value=True)
 
 
 def _c51(support: Support | None) -> nn.Module:
-    net = nn.Sequential(_mlp(OBS, BINS * N_ACTIONS), nn.Unflatten(-1, (BINS, N_ACTIONS)))
+    net = nn.Sequential(mlp(OBS, BINS * N_ACTIONS, HIDDEN), nn.Unflatten(-1, (BINS, N_ACTIONS)))
     actor = DistributionalQValueActor(
         net, support=torch.linspace(-10.0, 10.0, BINS), spec=OneHot(N_ACTIONS)
     )
@@ -119,10 +95,8 @@ def _c51(support: Support | None) -> nn.Module:
 
 def _critic(support: Support | None) -> nn.Module:
     if support is None:
-        return TensorDictModule(
-            _mlp(OBS + ACT, 1), in_keys=["observation", "action"], out_keys=["state_action_value"]
-        )
-    return CategoricalQValueCritic(_mlp(OBS + ACT, BINS), support)
+        return plain_critic(OBS, ACT, HIDDEN)
+    return categorical_critic(support, OBS, ACT, HIDDEN)
 
 
 def _sac(support: Support | None) -> nn.Module:
@@ -133,8 +107,7 @@ def _sac(support: Support | None) -> nn.Module:
 
 
 def _td3(support: Support | None) -> nn.Module:
-    spec = Bounded(-1.0, 1.0, (ACT,))
-    actor = Actor(nn.Sequential(_mlp(OBS, ACT), nn.Tanh()), spec=spec)
+    actor, spec = td3_actor(OBS, ACT, HIDDEN, tanh=True)
     if support is None:
         return MSETD3Loss(actor, _critic(None), action_spec=spec)
     return AHLGaussianTD3Loss(actor, _critic(support), action_spec=spec)

@@ -6,16 +6,16 @@ import copy
 
 import pytest
 import torch
-from nets import sac_actor
-from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
-from torchrl.data import (
-    Bounded,
-    LazyTensorStorage,
-    OneHot,
-    TensorDictPrioritizedReplayBuffer,
+from nets import (
+    categorical_critic,
+    dqn_actor,
+    mlp,
+    plain_critic,
+    sac_actor,
+    td3_actor,
+    transitions,
 )
-from torchrl.modules import MLP, Actor
+from torchrl.data import LazyTensorStorage, OneHot, TensorDictPrioritizedReplayBuffer
 from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 
 from torchrl_ahl import (
@@ -25,7 +25,6 @@ from torchrl_ahl import (
     AHLGaussianSACLoss,
     AHLGaussianTD3Loss,
     CategoricalQValueActor,
-    CategoricalQValueCritic,
     FixedSupport,
     RewardRangeSupport,
     SupportDecoder,
@@ -40,32 +39,17 @@ def _data(batch=B, discrete=False, reward_scale=1.0, seed=0):
         action = OneHot(N_ACTIONS).rand((batch,))
     else:
         action = torch.rand(batch, ACT, generator=gen) * 2 - 1
-    return TensorDict(
-        {
-            "observation": torch.randn(batch, OBS, generator=gen),
-            "action": action,
-            "next": {
-                "observation": torch.randn(batch, OBS, generator=gen),
-                "reward": torch.randn(batch, 1, generator=gen) * reward_scale,
-                "done": torch.zeros(batch, 1, dtype=torch.bool),
-                "terminated": torch.zeros(batch, 1, dtype=torch.bool),
-            },
-        },
-        [batch],
-    )
+    return transitions(action, OBS, gen, reward_scale=reward_scale)
 
 
 def _dqn(support, **kwargs):
     torch.manual_seed(0)
-    spec = OneHot(N_ACTIONS)
-    net = MLP(in_features=OBS, out_features=N_ACTIONS * support.num_bins, num_cells=[16])
-    actor = CategoricalQValueActor(net, support, spec)
+    actor, spec = dqn_actor(support, OBS, N_ACTIONS)
     return AHLGaussianDQNLoss(actor, support=support, action_space=spec, **kwargs)
 
 
 def _critic(support, out_features=None, logits_key="state_action_value_logits"):
-    net = MLP(in_features=OBS + ACT, out_features=out_features or support.num_bins, num_cells=[16])
-    return CategoricalQValueCritic(net, support, logits_key=logits_key)
+    return categorical_critic(support, OBS, ACT, out_features=out_features, logits_key=logits_key)
 
 
 def _sac(support, **kwargs):
@@ -78,8 +62,7 @@ def _sac(support, **kwargs):
 
 def _td3(support, **kwargs):
     torch.manual_seed(0)
-    spec = Bounded(-1.0, 1.0, (ACT,))
-    actor = Actor(MLP(in_features=OBS, out_features=ACT, num_cells=[16]), spec=spec)
+    actor, spec = td3_actor(OBS, ACT)
     kwargs.setdefault("critic", _critic(support))
     critic = kwargs.pop("critic")
     return AHLGaussianTD3Loss(actor, critic, support=support, action_spec=spec, **kwargs)
@@ -345,7 +328,7 @@ def test_state_dict_round_trip(algo):
 def test_wrong_number_of_bins_names_both_sizes(algo):
     support = FixedSupport(-1.0, 1.0, BINS)
     if algo == "dqn":
-        net = MLP(in_features=OBS, out_features=N_ACTIONS * (BINS - 1), num_cells=[8])
+        net = mlp(OBS, N_ACTIONS * (BINS - 1), hidden=8)
         actor = CategoricalQValueActor(net, support, OneHot(N_ACTIONS))
         with pytest.raises(
             ValueError, match=rf"{N_ACTIONS * (BINS - 1)} features.*{N_ACTIONS} \* {BINS}"
@@ -362,16 +345,10 @@ def test_mismatched_support_is_rejected():
     critic_support, loss_support = FixedSupport(-1.0, 1.0, BINS), FixedSupport(-1.0, 1.0, BINS)
     with pytest.raises(ValueError, match="different support"):
         _sac(loss_support, critic=_critic(critic_support))
-    plain = TensorDictModule(
-        MLP(in_features=OBS + ACT, out_features=1, num_cells=[8]),
-        in_keys=["observation", "action"],
-        out_keys=["state_action_value"],
-    )
-    actor = Actor(
-        MLP(in_features=OBS, out_features=ACT, num_cells=[8]), spec=Bounded(-1.0, 1.0, (ACT,))
-    )
+    plain = plain_critic(OBS, ACT, hidden=8)
+    actor, spec = td3_actor(OBS, ACT, hidden=8)
     with pytest.raises(ValueError, match="needs a support"):
-        AHLGaussianTD3Loss(actor, plain, action_spec=Bounded(-1.0, 1.0, (ACT,)))
+        AHLGaussianTD3Loss(actor, plain, action_spec=spec)
 
 
 @pytest.mark.parametrize(

@@ -20,7 +20,7 @@ import textwrap
 
 import pytest
 import torch
-from nets import sac_actor
+from nets import sac_actor, transitions
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.data import Bounded, Categorical, OneHot
@@ -66,19 +66,7 @@ def _data(discrete: bool, seed: int = 0) -> TensorDict:
         )
     else:
         action = torch.rand(B, ACT, generator=gen) * 2 - 1
-    return TensorDict(
-        {
-            "observation": torch.randn(B, OBS, generator=gen),
-            "action": action,
-            "next": {
-                "observation": torch.randn(B, OBS, generator=gen),
-                "reward": torch.randn(B, 1, generator=gen),
-                "done": torch.zeros(B, 1, dtype=torch.bool),
-                "terminated": torch.arange(B).reshape(B, 1) % 3 == 0,
-            },
-        },
-        [B],
-    )
+    return transitions(action, OBS, gen, terminated=torch.arange(B).reshape(B, 1) % 3 == 0)
 
 
 class LogitsHead(torch.nn.Module):
@@ -96,6 +84,16 @@ class LogitsHead(torch.nn.Module):
 def _logits_head(in_keys, in_features, shape, out_key):
     torch.manual_seed(123)
     return TensorDictModule(LogitsHead(in_features, shape), in_keys=in_keys, out_keys=[out_key])
+
+
+def _perturb_alike(theirs, ours, scale: float, seed: int) -> None:
+    """Add the same noise (``scale`` times a standard normal, from ``seed``) to each parameter
+    of ``theirs`` and copy the result into ``ours`` (the same parameters, in the same order)."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for a, b in zip(theirs.values(True, True), ours.values(True, True), strict=True):
+            a.add_(scale * torch.randn(a.shape, generator=gen))
+            b.copy_(a)
 
 
 def _copy_into(ours, theirs, names) -> None:
@@ -137,15 +135,9 @@ def _dqn_pair(double_dqn: bool, categorical: bool, ours_cls=AHLGaussianDQNLoss):
     else:
         support = None
         ours = ours_cls(net, action_space=space, double_dqn=double_dqn, delay_value=True)
-        with torch.no_grad():
-            gen = torch.Generator().manual_seed(7)
-            for a, b in zip(
-                theirs.target_value_network_params.values(True, True),
-                ours.target_value_network_params.values(True, True),
-                strict=True,
-            ):
-                a.add_(0.3 * torch.randn(a.shape, generator=gen))
-                b.copy_(a)
+        _perturb_alike(
+            theirs.target_value_network_params, ours.target_value_network_params, 0.3, seed=7
+        )
     return ours, theirs, support
 
 
@@ -190,6 +182,17 @@ def _critic_with_logits():
     return TensorDictSequential(_plain_critic(), head)
 
 
+def _run_both(ours, theirs, data: TensorDict) -> tuple[TensorDict, ...]:
+    """Both losses on copies of ``data`` from the same seed: ``(mine, other, out, ref)``, the
+    copies (with their ``td_error``) and the outputs."""
+    mine, other = data.clone(), data.clone()
+    torch.manual_seed(5)
+    out = ours(mine)
+    torch.manual_seed(5)
+    ref = theirs(other)
+    return mine, other, out, ref
+
+
 def _actor():
     torch.manual_seed(0)
     return sac_actor(OBS, ACT)
@@ -206,12 +209,7 @@ def test_sac_targets_priorities_and_actor_loss_are_sacloss():
         ours.actor_network_params.to_tensordict(), theirs.actor_network_params.to_tensordict()
     )
     expected_targets = _record_targets(theirs)
-    data = _data(discrete=False)
-    mine, other = data.clone(), data.clone()
-    torch.manual_seed(5)
-    out = ours(mine)
-    torch.manual_seed(5)
-    ref = theirs(other)
+    mine, other, out, ref = _run_both(ours, theirs, _data(discrete=False))
     torch.testing.assert_close(support.seen[0], expected_targets[0], **EXACT)
     torch.testing.assert_close(mine["td_error"], other["td_error"], **EXACT)
     for key in ("loss_actor", "loss_alpha", "alpha", "entropy"):
@@ -229,21 +227,12 @@ def test_td3_targets_priorities_and_actor_loss_are_td3loss():
     support = RecordingSupport(-5.0, 5.0, BINS)
     ours = AHLGaussianTD3Loss(actor(), _critic_with_logits(), support=support, **kwargs)
     _copy_into(ours, theirs, ["qvalue_network_params", "target_qvalue_network_params"])
-    with torch.no_grad():  # the target actor matters in TD3's target: make it differ
-        gen = torch.Generator().manual_seed(9)
-        for a, b in zip(
-            theirs.target_actor_network_params.values(True, True),
-            ours.target_actor_network_params.values(True, True),
-            strict=True,
-        ):
-            a.add_(0.1 * torch.randn(a.shape, generator=gen))
-            b.copy_(a)
+    # the target actor matters in TD3's target: make it differ
+    _perturb_alike(
+        theirs.target_actor_network_params, ours.target_actor_network_params, 0.1, seed=9
+    )
     data = _data(discrete=False)
-    mine, other = data.clone(), data.clone()
-    torch.manual_seed(5)
-    out = ours(mine)
-    torch.manual_seed(5)
-    ref = theirs(other)
+    mine, other, out, ref = _run_both(ours, theirs, data)
     torch.testing.assert_close(support.seen[0], ref["target_value"], **EXACT)
     torch.testing.assert_close(mine["td_error"], other["td_error"], **EXACT)
     for key in ref.keys():
