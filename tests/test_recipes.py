@@ -235,9 +235,9 @@ def test_killed_run_resumes_from_its_checkpoint(sig, tmp_path):
     command = [
         *recipe("dqn"),
         f"hydra.run.dir={tmp_path}",
-        "collector.total_frames=6000",
+        "collector.total_frames=4000",
         "collector.init_random_frames=200",
-        "env.budget.cpu.checkpoint_every=1000",
+        "env.budget.cpu.checkpoint_every=500",
         "env.budget.cpu.log_every=500",
         "env.budget.cpu.eval_every=100000",
         "logger.progress=false",
@@ -247,21 +247,21 @@ def test_killed_run_resumes_from_its_checkpoint(sig, tmp_path):
     proc = subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV, cwd=ROOT
     )
-    _wait_for_checkpoint(tmp_path, proc, 2000, timeout=600)
+    _wait_for_checkpoint(tmp_path, proc, 1000, timeout=600)
     proc.send_signal(sig)
     output = proc.communicate(timeout=300)[0]
     pointer = (tmp_path / "checkpoints" / "latest").read_text().strip()
     saved = int(pointer.split("_")[1])
     if sig == signal.SIGTERM:
         assert f"checkpoint written at {saved} frames" in output
-    assert saved < 6000
+    assert saved < 4000
     resumed = subprocess.run(
         command, capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=900
     )
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert f"at {saved} frames" in resumed.stdout
     final = int((tmp_path / "checkpoints" / "latest").read_text().strip().split("_")[1])
-    assert final == 6000
+    assert final == 4000
     # the curves continue from the saved frame without duplicated or missing steps
     steps = [
         int(line.split(",")[0])
@@ -269,7 +269,7 @@ def test_killed_run_resumes_from_its_checkpoint(sig, tmp_path):
         .read_text()
         .splitlines()
     ]
-    assert steps == sorted(set(steps)) and steps[-1] == 6000
+    assert steps == list(range(500, 4001, 500))
 
 
 
