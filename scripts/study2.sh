@@ -2,12 +2,14 @@
 # The second study of docs/results.md ("Part two"): does a learned support remove the range
 # choice? Every support strategy against the ways the field picks a range today.
 #
-#   bash scripts/study2.sh [q1|q2|q3|export|report|all ...]     (default: all)
+#   bash scripts/study2.sh [q1|q1_starts|q2|q3|export|report|all ...]     (default: all)
 #
-# q1: SAC on Hopper-v5 and Walker2d-v5, 30,000 frames: MSE; HL-Gauss on the grid [-10, 10],
-#     [-100, 100], [-1000, 1000] (the tuned oracle is its best cell per task); AHL-Gaussian,
-#     two-sided and DySEL started at [-1, 1], [-10, 10] and [-1000, 1000]; target-scaled,
-#     SimbaV2 reward scaling, running statistics.
+# q1: SAC on Hopper-v5 and Walker2d-v5, 30,000 frames: the two-sided support started at
+#     [-1, 1], [-10, 10] and [-1000, 1000]; MSE; HL-Gauss on the grid [-10, 10], [-100, 100],
+#     [-1000, 1000] (the tuned oracle is its best cell per task); AHL-Gaussian and DySEL from
+#     [-1, 1]; SimbaV2 reward scaling.
+# q1_starts: AHL-Gaussian and DySEL from [-10, 10] and [-1000, 1000]; target-scaled and
+#     running statistics.
 # q3: reward scale, training rewards x0.01, x1, x100 (env.reward_scale), no retuning: DQN on
 #     CartPole (with C51) and SAC on Pendulum, every method at its default start.
 # q2: DQN on MinAtar Breakout, SpaceInvaders and Asterix, 100,000 frames: two-sided, DySEL,
@@ -17,11 +19,12 @@
 #     docs/results.md's report blocks.
 #
 # Cells run in the order written here, each with all its seeds: the cells that answer a
-# question's claim first (in Q1 the two-sided support from every start, then the fixed grid). Every run is a resumable recipe run under
+# question's claim first (in Q1 the two-sided support from every start, then the fixed grid), each
+# cell on every task of its question. Every run is a resumable recipe run under
 # study2/<question>/: relaunching resumes the unfinished runs and skips the finished ones.
 # STUDY_JOBS (default 2) runs in parallel, one torch thread each; SEEDS (default 0,1,2,3,4),
-# Q1_ENVS (default Hopper-v5,Walker2d-v5) and Q2_GAMES (Breakout,SpaceInvaders,Asterix) narrow
-# a launch without touching finished runs.
+# Q1_ENVS (default Hopper-v5,Walker2d-v5) and Q2_GAMES (Breakout,SpaceInvaders,Asterix), Hydra
+# sweep lists, narrow a launch without touching finished runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -31,32 +34,30 @@ JOBS=${STUDY_JOBS:-2}
 SEEDS=${SEEDS:-0,1,2,3,4}
 COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)
 
-q1() {
-  local env
-  for env in ${Q1_ENVS:-Hopper-v5 Walker2d-v5}; do
-    local budget=(
-      env=mujoco "env.name=$env" "seed=$SEEDS"
-      collector.total_frames=30000 collector.init_random_frames=2000 replay_buffer.size=30000
-      env.budget.cpu.log_every=500 env.budget.cpu.eval_every=5000
-      env.budget.cpu.checkpoint_every=10000 logger.eval_episodes=5 "network.hidden=[128,128]"
-      optim.batch_size=128 optim.updates_per_batch=25 hydra.sweep.dir=study2/q1
-    )
-    local half
-    for half in 1 10 1000; do  # the learned supports from each start; HL-Gauss on the grid
-      $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=two_sided \
-        "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
-    done
-    $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=mse
-    for half in 10 100 1000; do
-      $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=hl_gauss \
-        "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
-    done
-    for half in 1 10 1000; do
-      $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=ahl_gauss,dysel \
-        "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
-    done
-    $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=target_scaled,simba_v2,running_stats
-  done
+q1_run() {  # the Q1 budget for both tasks, then the cell's own overrides
+  $PY -m recipes.sac "${COMMON[@]}" env=mujoco "env.name=${Q1_ENVS:-Hopper-v5,Walker2d-v5}" \
+    "seed=$SEEDS" collector.total_frames=30000 collector.init_random_frames=2000 \
+    replay_buffer.size=30000 env.budget.cpu.log_every=500 env.budget.cpu.eval_every=5000 \
+    env.budget.cpu.checkpoint_every=10000 logger.eval_episodes=5 "network.hidden=[128,128]" \
+    optim.batch_size=128 optim.updates_per_batch=25 hydra.sweep.dir=study2/q1 "$@"
+}
+
+start() {  # a cell whose interval starts at [-$2, $2]
+  q1_run "loss=$1" "loss.support.v_min=-$2" "loss.support.v_max=$2" "tag=_pm$2"
+}
+
+q1() {  # the claim's cells: the two-sided support from every start, MSE, the oracle's grid,
+  # and every other method at its default start
+  start two_sided 1; start two_sided 10; start two_sided 1000
+  q1_run loss=mse
+  start hl_gauss 10; start hl_gauss 100; start hl_gauss 1000
+  start ahl_gauss 1; start dysel 1
+  q1_run loss=simba_v2
+}
+
+q1_starts() {  # the paper's support and DySEL from the wide starts; the heuristics
+  start ahl_gauss 10; start ahl_gauss 1000; start dysel 10; start dysel 1000
+  q1_run loss=target_scaled,running_stats
 }
 
 q3() {
@@ -103,11 +104,12 @@ report() {
 
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(all)
-[ "${steps[*]}" = all ] && steps=(q1 q3 q2 export report)
+[ "${steps[*]}" = all ] && steps=(q1 q3 q1_starts q2 export report)
 for step in "${steps[@]}"; do
   case "$step" in
-    q1|q2|q3|report) "$step" ;;
+    q1|q1_starts|q2|q3|report) "$step" ;;
     export) export_logs ;;
-    *) echo "unknown step '$step': expected q1, q2, q3, export, report or all" >&2; exit 2 ;;
+    *) echo "unknown step '$step': expected q1, q1_starts, q2, q3, export, report or all" >&2
+       exit 2 ;;
   esac
 done
