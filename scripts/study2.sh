@@ -46,13 +46,11 @@ start() {  # a cell whose interval starts at [-$2, $2]
   q1_run "loss=$1" "loss.support.v_min=-$2" "loss.support.v_max=$2" "tag=_pm$2"
 }
 
-q1() {  # the claim's cells: the two-sided support from every start, MSE, the oracle's grid,
-  # and every other method at its default start
-  start two_sided 1; start two_sided 10; start two_sided 1000
-  q1_run loss=mse
-  start hl_gauss 10; start hl_gauss 100; start hl_gauss 1000
-  start ahl_gauss 1; start dysel 1
-  q1_run loss=simba_v2
+q1() {  # the claim's cells first: the two-sided support from the narrow and the wide start and
+  # the oracle's grid, then MSE, the middle start and every other method at its default start
+  start two_sided 1; start hl_gauss 100; start two_sided 1000; start hl_gauss 1000
+  start hl_gauss 10; q1_run loss=mse; start two_sided 10
+  start ahl_gauss 1; start dysel 1; q1_run loss=simba_v2
 }
 
 q1_starts() {  # the paper's support and DySEL from the wide starts; the heuristics
