@@ -14,7 +14,8 @@
 #     CartPole (with C51) and SAC on Pendulum, every method at its default start.
 # q2: DQN on MinAtar Breakout, SpaceInvaders and Asterix, 100,000 frames: two-sided, DySEL,
 #     AHL-Gaussian, SimbaV2 and the first study's methods.
-# export: copies every run's run.json and CSV scalars from study2/ into docs/study2/ (committed).
+# export: copies every complete run's run.json and CSV scalars from study2/ into docs/study2/
+#     (committed); unfinished runs stay out until they finish.
 # report: the figures and tables of docs/ part two from docs/study2/, written into
 #     docs/results.md's report blocks.
 #
@@ -83,11 +84,13 @@ q2() {
     env.budget.cpu.eval_every=10000 env.budget.cpu.checkpoint_every=25000 hydra.sweep.dir=study2/q2
 }
 
-export_logs() {
+export_logs() {  # the complete runs only: their last evaluation at collector.total_frames
   [ -d study2 ] || return 0
-  find study2 -name run.json | while read -r info; do
+  find study2 -name run.json | sort | while read -r info; do
     run=$(dirname "$info")
-    [ -d "$run/logs/scalars" ] || continue
+    total=$($PY -c 'import json, sys; print(json.load(open(sys.argv[1]))["config"]["collector"]["total_frames"])' "$info")
+    last=$(tail -n 1 "$run/logs/scalars/eval/return.csv" 2>/dev/null | cut -d, -f1)
+    [ "${last%.*}" = "$total" ] || continue
     dest="docs/study2/${run#study2/}"
     mkdir -p "$dest/logs"
     cp "$info" "$dest/"
