@@ -99,11 +99,16 @@ def _iqm_mean(x: np.ndarray) -> np.ndarray:
     return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])
 
 
-def interval_estimates(matrices: dict[str, np.ndarray], func, reps: int = REPS, seed: int = 0):
-    """rliable's point estimates and stratified-bootstrap 95% intervals; seeded, so the report
-    is byte-identical (rliable's bootstrap draws from NumPy's global generator)."""
-    np.random.seed(seed)
-    return rly.get_interval_estimates(matrices, func, reps=reps)
+def interval_estimates(matrices: dict, func, reps: int = REPS, seed: int = 0):
+    """rliable's point estimates and stratified-bootstrap 95% intervals, each method's bootstrap
+    seeded on its own (rliable draws from NumPy's global generator), so that the report is
+    byte-identical and a method's interval does not move when another method is added."""
+    points, cis = {}, {}
+    for name, scores in matrices.items():
+        np.random.seed(seed)
+        p, c = rly.get_interval_estimates({name: scores}, func, reps=reps)
+        points[name], cis[name] = p[name], c[name]
+    return points, cis
 
 
 def aggregate_table(matrices: dict[str, np.ndarray], reps: int = REPS) -> str:
@@ -150,9 +155,11 @@ def width_ratio(run: Path) -> float | None:
 
 def claim_table(groups: Groups, scores, tasks: list[str], reps: int = REPS) -> str:
     """Q1's claim, per learned support and start: its IQM against the oracle's interval, the
-    probability that it beats the oracle, and its final width over the targets' range."""
-    if not all(any(m.startswith(GRID) and t in s for m, s in scores.items()) for t in tasks):
-        return "(the HL-Gauss grid has no complete cell on some task yet)\n"
+    probability that it beats the oracle, and its final width over the targets' range, on the
+    tasks where the HL-Gauss grid has complete runs."""
+    tasks = [t for t in tasks if any(m.startswith(GRID) and t in s for m, s in scores.items())]
+    if not tasks:
+        return "(the HL-Gauss grid has no complete cell yet)\n"
     oracle_x, chosen = oracle(scores, tasks)
     cells = sorted(m for m in scores if m.split("_pm")[0] in LEARNED)
     matrices = {m: x for m in cells if (x := as_matrix(scores[m], tasks)) is not None}
@@ -160,9 +167,11 @@ def claim_table(groups: Groups, scores, tasks: list[str], reps: int = REPS) -> s
     pairs = {m: (x, oracle_x) for m, x in matrices.items()}
     p_points, p_cis = interval_estimates(pairs, metrics.probability_of_improvement, reps)
     lo, hi = cis["oracle"][:, 0]
+    missing = [m for m in cells if m not in matrices]
     lines = [
-        f"Oracle (best HL-Gauss grid cell per task, chosen on these runs): {chosen}; its IQM "
-        f"{_fmt(points['oracle'][0], lo, hi)}.",
+        f"Oracle (per task the HL-Gauss grid cell of the best mean score, chosen on these runs): "
+        f"{chosen}; its IQM {_fmt(points['oracle'][0], lo, hi)}."
+        + (f" Not yet on every task: {', '.join(missing)}." if missing else ""),
         "",
         "| cell | IQM [95% CI] | IQM >= lower end of the oracle's CI | P(cell > oracle) [95% CI] | "
         "final width / targets' range: median (max) over runs |",
@@ -270,10 +279,14 @@ def dynamics_table(groups: Groups) -> str:
         "distance |",
         "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for (algo, env, label), runs in sorted(groups.items()):
+    for (algo, env, label), all_runs in sorted(groups.items()):
+        runs = [r for r in all_runs if all(curves([r], f"train/{k}") is not None
+                                           for k in ("v_min", "v_max", "projection_error"))]
+        if not runs:
+            continue
         lo, hi = curves(runs, "train/v_min"), curves(runs, "train/v_max")
         err = curves(runs, "train/projection_error")
-        if lo is None or hi is None or err is None:
+        if lo is None or hi is None or err is None or lo[1].shape != hi[1].shape:
             continue
         width = hi[1] - lo[1]
         down = [moves_back(lo[1][i], +1, width[i]) for i in range(len(runs))]
@@ -305,7 +318,10 @@ def question(
     scores = score_matrices(groups)
     tasks = sorted({t for s in scores.values() for t in s})
     matrices = {m: x for m, s in scores.items() if (x := as_matrix(s, tasks)) is not None}
-    named[f"{name}_aggregate"] = aggregate_table(matrices, reps)
+    partial = sorted(set(scores) - set(matrices))
+    named[f"{name}_aggregate"] = aggregate_table(matrices, reps) + (
+        f"\nNot in the aggregate (no complete run yet on some of the {len(tasks)} tasks): "
+        f"{', '.join(partial)}.\n" if partial else "")
     plot_profiles(matrices, out / "profiles.png", f"{QUESTIONS[name]} ({len(tasks)} tasks)",
                   reps)
     if name == "q1":

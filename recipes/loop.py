@@ -203,7 +203,14 @@ def train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
         for name, opt in agent.optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
         if reward_scaling is not None:
+            if "reward_scaling" not in state:
+                raise ValueError(
+                    f"{latest} holds no reward-scaling statistics, but loss={cfg.loss.name} "
+                    f"scales rewards: resume it with the loss it was trained with"
+                )
             reward_scaling.load_state_dict(state["reward_scaling"])
+            # the collector starts new episodes: no return is running
+            reward_scaling.running_return.zero_()
         frames, updates = state["frames"], state["updates"]
         set_rng_state(state["rng"])
         truncate_csv_logs(run_dir, frames)

@@ -22,17 +22,17 @@ def batch(reward, done) -> TensorDict:
 
 
 def expected_statistics(rewards, dones, gamma):
-    """Running returns by a loop over (env, t), and their mean and variance pooled with the
-    transform's prior (mean 0, variance 1, weight 1e-4) from first and second raw moments."""
+    """Running returns by a loop over (env, t) as SimbaV2's ``RewardNormalizer`` writes them
+    (``G = gamma * (1 - done) * G + r``, done and r of one transition), and their mean and
+    variance pooled with the transform's prior (mean 0, variance 1, weight 1e-4) from first and
+    second raw moments."""
     envs, steps = rewards.shape
     returns = []
     for e in range(envs):
         g = 0.0
         for t in range(steps):
-            g = gamma * g + rewards[e, t]
+            g = gamma * (1.0 - dones[e, t]) * g + rewards[e, t]
             returns.append(g)
-            if dones[e, t]:
-                g = 0.0
     returns = np.array(returns)
     w0 = 1e-4
     total = w0 + returns.size
@@ -75,10 +75,13 @@ def test_each_branch_of_the_divisor():
 
 
 def test_an_episode_end_restarts_the_running_return():
+    """SimbaV2's order: the terminal transition's return is its reward alone, and the next
+    episode goes on from it (gamma 0.5, rewards 4, 4, 4 with the second terminal: G = 4, 4, 6)."""
     scaling = SimbaV2RewardScaling(gamma=0.5, v_max=1.0)
-    scaling.observe(batch([4.0, 4.0], [False, True]))  # G = 4, 6, then reset
-    scaling.observe(batch([1.0], [False]))  # G = 1, not 0.5 * 6 + 1
-    assert scaling.running_return.item() == 1.0
+    scaling.observe(batch([4.0, 4.0], [False, True]))
+    assert scaling.running_return.item() == 4.0
+    scaling.observe(batch([4.0], [False]))  # across batches: 0.5 * 4 + 4
+    assert scaling.running_return.item() == 6.0
     assert scaling.return_max.item() == 6.0
 
 
@@ -133,3 +136,15 @@ def test_a_batch_of_another_number_of_environments_is_refused():
     scaling = SimbaV2RewardScaling(gamma=0.9, num_envs=2)
     with pytest.raises(ValueError, match="num_envs=2"):
         scaling.observe(batch(torch.ones(3, 4), torch.zeros(3, 4)))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA: statistics on the GPU")
+def test_statistics_on_the_gpu_take_batches_stored_on_the_cpu():
+    scaling = SimbaV2RewardScaling(gamma=0.9).to("cuda")
+    data = batch(torch.arange(1.0, 5.0), torch.zeros(4))  # collectors store on the CPU
+    scaling.observe(data)
+    cpu = SimbaV2RewardScaling(gamma=0.9)
+    cpu.observe(data)
+    assert scaling.scale.item() == pytest.approx(cpu.scale.item())
+    out = scaling(data.to("cuda"))
+    torch.testing.assert_close(out["next", "reward"].cpu(), cpu(data)["next", "reward"])

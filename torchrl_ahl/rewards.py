@@ -21,7 +21,8 @@ class SimbaV2RewardScaling(Transform):
     """SimbaV2's reward scaling (Lee et al. 2025, "Hyperspherical Normalization for Scalable
     Deep Reinforcement Learning", Section 4 and their ``RewardNormalizer``).
 
-    Each environment keeps a running discounted return ``G_t = gamma (1 - done) G_{t-1} + r_t``;
+    Each environment keeps a running discounted return ``G_t = gamma (1 - d_t) G_{t-1} + r_t``
+    (``d_t`` the done flag of the transition that gave ``r_t``, as in SimbaV2's code);
     its variance ``Var[G]`` is tracked with the parallel mean/variance merge of Chan et al.
     (1979) (OpenAI Baselines' ``RunningMeanStd``: mean 0, variance 1, count 1e-4 before any
     data) and ``G_max`` is the largest ``|G|`` seen. A reward sampled for an update is divided by
@@ -96,22 +97,28 @@ class SimbaV2RewardScaling(Transform):
         reward = batch.get(self.in_keys[0])
         done = batch.get(("next", "done"))
         steps = batch.batch_size[-1] if batch.batch_dims else 1
-        envs = batch.numel() // max(steps, 1)
+        if steps == 0:
+            return
+        envs = batch.numel() // steps
         if envs != self.num_envs:
             raise ValueError(
                 f"the batch holds {envs} environments (batch size {tuple(batch.batch_size)}, time "
                 f"last) but the transform was built with num_envs={self.num_envs}"
             )
-        reward = reward.reshape(envs, steps).to(torch.float64)
-        done = done.reshape(envs, steps)
+        # on the statistics' device (collected batches are stored on the CPU)
+        device = self.running_return.device
+        reward = reward.reshape(envs, steps).to(device, torch.float64)
+        done = done.reshape(envs, steps).to(device)
         finite = torch.isfinite(reward)
         reward = torch.where(finite, reward, 0.0)
         g = self.running_return.clone()
         returns = []
         for t in range(steps):
-            g = self.gamma * g + reward[:, t]
+            # SimbaV2's order (and gymnasium's NormalizeReward's): the done of the same
+            # transition as r_t clears the return before r_t is added, so a terminal step's
+            # return is its reward alone
+            g = self.gamma * torch.where(done[:, t], 0.0, g) + reward[:, t]
             returns.append(g)
-            g = torch.where(done[:, t], 0.0, g)
         self.running_return.copy_(g)
         returns = torch.stack(returns, -1)[finite]
         if returns.numel() == 0:
@@ -131,7 +138,7 @@ class SimbaV2RewardScaling(Transform):
         self.count.copy_(total)
 
     def _apply_transform(self, reward: Tensor) -> Tensor:
-        return reward / self.scale.to(reward.dtype)
+        return reward / self.scale.to(reward.device, reward.dtype)
 
     def _inv_apply_transform(self, reward: Tensor) -> Tensor:
         return reward  # stored unscaled
