@@ -174,14 +174,24 @@ def train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     """Collect, store, update, log, evaluate and checkpoint until the budget is spent.
 
     Relaunching the same command resumes from the last checkpoint in the run directory.
-    Returns the final metrics (``eval/return`` among them) and ``frames``.
+    Returns the final metrics (``eval/return`` among them) and ``frames``. Denormal floats are
+    flushed to zero while it runs (they slow CPU arithmetic by orders of magnitude) and not
+    after: the flag is process-wide, and code that calls ``train`` and goes on (tests, notebooks)
+    gets IEEE arithmetic back.
     """
     check_config(cfg, algo)
+    torch.set_flush_denormal(True)
+    try:
+        return _train(cfg, algo, build)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     b = budget(cfg)
     run_dir = run_directory(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.device)
-    torch.set_flush_denormal(True)
     seed_everything(cfg.seed)
     write_run_info(run_dir, cfg, algo)
 

@@ -167,6 +167,14 @@ def test_an_invalid_command_line_fails_with_the_accepted_values(as_file, tmp_pat
     assert not (tmp_path / "run.json").exists()
 
 
+def test_training_leaves_denormal_floats_representable(tmp_path):
+    """``train`` flushes denormals while it runs; the flag is process-wide, so it must be off
+    again afterwards (Hypothesis, among others, refuses to run under flush-to-zero)."""
+    train(tiny("dqn", tmp_path), "dqn", BUILDERS["dqn"])
+    tiny_float = torch.tensor(1e-40) * torch.tensor(1.0)  # a float32 subnormal
+    assert tiny_float.item() != 0.0
+
+
 def test_simba_v2_scaling_sees_every_frame_once_and_resumes(tmp_path):
     """``loss=simba_v2``: the reward statistics are saved with each checkpoint and a resumed run
     goes on from them: one running return per collected frame, none counted twice."""
