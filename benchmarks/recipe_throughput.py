@@ -178,28 +178,31 @@ def main(argv: list[str] | None = None) -> str:
                              f"valid choices: {', '.join(LOSSES[algo])}")
     if "cudagraphs" in modes and not cuda:
         raise ValueError("--modes=cudagraphs needs --device=cuda")
-    torch.set_flush_denormal(True)
-    with tempfile.TemporaryDirectory() as tmp:
-        pipelines = []
-        for algo in algos:
-            for loss in losses:
-                for mode in modes:
-                    run_dir = Path(tmp) / f"{algo}_{loss}_{mode}"
-                    p = build_pipeline(algo, loss, mode, args.device, args.set, run_dir)
-                    start = time.perf_counter()
-                    while len(p.buffer) < p.batch_size:  # fill, then warm up
-                        p.run(1)
-                    p.run(args.warmup)
-                    print(f"built and warmed up {algo} {loss} {mode} "
-                          f"({time.perf_counter() - start:.0f} s)", flush=True)
-                    pipelines.append(p)
-        for r in range(args.rounds):
-            order = pipelines[r % len(pipelines):] + pipelines[: r % len(pipelines)]
-            for p in order:
-                p.rates.append(p.run(-(-args.frames // p.frames_per_batch)))
-            print(f"round {r + 1}/{args.rounds} done", flush=True)
-        for p in pipelines:
-            p.collector.shutdown()
+    torch.set_flush_denormal(True)  # as the recipes train; off at the end (process-wide flag)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            pipelines = []
+            for algo in algos:
+                for loss in losses:
+                    for mode in modes:
+                        run_dir = Path(tmp) / f"{algo}_{loss}_{mode}"
+                        p = build_pipeline(algo, loss, mode, args.device, args.set, run_dir)
+                        start = time.perf_counter()
+                        while len(p.buffer) < p.batch_size:  # fill, then warm up
+                            p.run(1)
+                        p.run(args.warmup)
+                        print(f"built and warmed up {algo} {loss} {mode} "
+                              f"({time.perf_counter() - start:.0f} s)", flush=True)
+                        pipelines.append(p)
+            for r in range(args.rounds):
+                order = pipelines[r % len(pipelines):] + pipelines[: r % len(pipelines)]
+                for p in order:
+                    p.rates.append(p.run(-(-args.frames // p.frames_per_batch)))
+                print(f"round {r + 1}/{args.rounds} done", flush=True)
+            for p in pipelines:
+                p.collector.shutdown()
+    finally:
+        torch.set_flush_denormal(False)
     device = torch.cuda.get_device_name() if cuda else f"CPU ({torch.get_num_threads()} threads)"
     header = (f"{args.rounds} interleaved rounds of {args.frames} frames each, "
               f"{device}, torch {torch.__version__}")
