@@ -1,8 +1,9 @@
-"""Test ordering and isolation for parallel runs: the modules that train end to end (minutes each) are
-collected first, so that pytest-xdist starts them on separate workers at the beginning instead
-of leaving one worker with a long test at the end while the others are idle (longest tasks
-first). The order is a fixed function of the module names, the same on every worker, as xdist
-requires."""
+"""Test ordering and isolation for parallel runs.
+
+The modules that train end to end (minutes each) are collected first, so that pytest-xdist
+starts them on separate workers at the beginning instead of leaving one worker with a long test
+at the end while the others are idle (longest tasks first). The order is a fixed function of
+the module names, the same on every worker, as xdist requires."""
 
 from __future__ import annotations
 
