@@ -89,7 +89,7 @@ export_logs() {  # the complete runs only: their last evaluation at collector.to
   find study2 -name run.json | sort | while read -r info; do
     run=$(dirname "$info")
     total=$($PY -c 'import json, sys; print(json.load(open(sys.argv[1]))["config"]["collector"]["total_frames"])' "$info")
-    last=$(tail -n 1 "$run/logs/scalars/eval/return.csv" 2>/dev/null | cut -d, -f1)
+    last=$(tail -n 1 "$run/logs/scalars/eval/return.csv" 2>/dev/null | cut -d, -f1 || true)
     [ "${last%.*}" = "$total" ] || continue
     dest="docs/study2/${run#study2/}"
     mkdir -p "$dest/logs"
@@ -97,6 +97,7 @@ export_logs() {  # the complete runs only: their last evaluation at collector.to
     rm -rf "$dest/logs/scalars"
     cp -r "$run/logs/scalars" "$dest/logs/"
   done
+  return 0  # the loop's last test decides its status otherwise
 }
 
 report() {
