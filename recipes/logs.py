@@ -40,6 +40,19 @@ def truncate_csv_logs(run_dir: Path, frames: int) -> None:
         os.replace(tmp, path)
 
 
+def last_logged_step(run_dir: Path, name: str = "eval/return") -> int | None:
+    """The step (frames) of the last row of scalar ``name``'s CSV log, or None without one.
+
+    A run whose checkpoints are gone but whose logs survive (a study's committed logs restored
+    into a fresh checkout) is complete when its last evaluation is at the budget's end.
+    """
+    path = run_dir / "logs" / "scalars" / f"{name}.csv"
+    if not path.is_file():
+        return None
+    rows = [r for r in path.read_text().splitlines() if r]
+    return int(float(rows[-1].split(",")[0])) if rows else None
+
+
 def log_metrics(logger: Logger | None, metrics: dict[str, float], step: int) -> None:
     """Log every finite metric at ``step`` (frames)."""
     if logger is None:

@@ -30,7 +30,14 @@ from recipes.checkpointing import Checkpointer, GracefulExit, rng_state, set_rng
 from recipes.config import budget, check_config, resolve_device, seed_everything
 from recipes.environments import make_env
 from recipes.evaluation import Throughput, episode_returns, evaluate
-from recipes.logs import log_metrics, loss_metrics, make_logger, truncate_csv_logs, write_run_info
+from recipes.logs import (
+    last_logged_step,
+    log_metrics,
+    loss_metrics,
+    make_logger,
+    truncate_csv_logs,
+    write_run_info,
+)
 from recipes.replay import make_replay_buffer
 from torchrl_ahl.rewards import SimbaV2RewardScaling
 
@@ -191,6 +198,11 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     b = budget(cfg)
     run_dir = run_directory(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
+    checkpointer = Checkpointer(run_dir, keep=cfg.checkpoint.keep)
+    logged = last_logged_step(run_dir)
+    if checkpointer.latest() is None and (logged or 0) >= cfg.collector.total_frames > 0:
+        print(f"run already complete (its logs end at {logged} frames; no checkpoint)")
+        return {"frames": logged}
     device = resolve_device(cfg.device)
     seed_everything(cfg.seed)
     write_run_info(run_dir, cfg, algo)
@@ -201,7 +213,6 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     eval_env = make_env(cfg, train=False)
     eval_env.set_seed(cfg.seed + 10_000)
     buffer = make_replay_buffer(cfg, run_dir)
-    checkpointer = Checkpointer(run_dir, keep=cfg.checkpoint.keep)
     reward_scaling = make_reward_scaling(cfg, device)
 
     frames, updates = 0, 0
@@ -225,7 +236,8 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
         set_rng_state(state["rng"])
         truncate_csv_logs(run_dir, frames)
         print(f"resumed from {latest} at {frames} frames, {updates} updates", flush=True)
-
+    else:
+        truncate_csv_logs(run_dir, 0)  # rows of a start killed before its first checkpoint
     logger = make_logger(cfg, run_dir)
     total = int(cfg.collector.total_frames)
     init_random_frames = int(cfg.collector.init_random_frames)

@@ -22,7 +22,9 @@
 # Cells run in the order written here, each with all its seeds: the cells that answer a
 # question's claim first (in Q1 the two-sided support from every start, then the fixed grid), each
 # cell on every task of its question. Every run is a resumable recipe run under
-# study2/<question>/: relaunching resumes the unfinished runs and skips the finished ones.
+# study2/<question>/: relaunching resumes the unfinished runs and skips the finished ones; in a
+# fresh checkout the complete runs' committed logs (docs/study2) are copied back first, so the
+# finished cells are not rerun.
 # STUDY_JOBS (default 2) runs in parallel, one torch thread each; SEEDS (default 0,1,2,3,4),
 # Q1_ENVS (default Hopper-v5,Walker2d-v5) and Q2_GAMES (Breakout,SpaceInvaders,Asterix), Hydra
 # sweep lists, narrow a launch without touching finished runs.
@@ -100,6 +102,19 @@ export_logs() {  # the complete runs only: their last evaluation at collector.to
   return 0  # the loop's last test decides its status otherwise
 }
 
+restore_logs() {  # a fresh checkout: the committed complete runs go back under study2/, where
+  # the recipe reads their logs' last evaluation and skips them (they have no checkpoints)
+  [ -d docs/study2 ] || return 0
+  find docs/study2 -name run.json | sort | while read -r info; do
+    run=study2/$(dirname "${info#docs/study2/}")
+    [ -e "$run" ] && continue
+    mkdir -p "$run/logs"
+    cp "$info" "$run/"
+    cp -r "$(dirname "$info")/logs/scalars" "$run/logs/"
+  done
+  return 0
+}
+
 report() {
   $PY -m analysis.study2_report docs/study2 --out docs --results docs/results.md
 }
@@ -107,6 +122,7 @@ report() {
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(all)
 [ "${steps[*]}" = all ] && steps=(q1 q3 q1_starts q2 export report)
+restore_logs
 for step in "${steps[@]}"; do
   case "$step" in
     q1|q1_starts|q2|q3|report) "$step" ;;

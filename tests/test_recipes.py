@@ -192,6 +192,25 @@ def test_simba_v2_scaling_sees_every_frame_once_and_resumes(tmp_path):
     assert scaling_state()["count"].item() == pytest.approx(300 + 1e-4)
 
 
+def test_logs_without_checkpoints_mark_a_run_complete_or_are_restarted(tmp_path):
+    """A study's committed logs restored into a fresh checkout (no checkpoints): a run whose last
+    evaluation is at the budget's end is not rerun; one whose logs stop short starts again from
+    frame 0 with its old rows dropped, so no curve holds a step twice."""
+    cfg = tiny("dqn", tmp_path)
+    train(cfg, "dqn", BUILDERS["dqn"])
+    shutil.rmtree(tmp_path / "checkpoints")
+    curve = (tmp_path / "logs" / "scalars" / "eval" / "return.csv").read_text()
+    assert train(cfg, "dqn", BUILDERS["dqn"]) == {"frames": 200}
+    assert (tmp_path / "logs" / "scalars" / "eval" / "return.csv").read_text() == curve
+    assert not (tmp_path / "checkpoints").exists() or not any((tmp_path / "checkpoints").iterdir())
+
+    longer = tiny("dqn", tmp_path, "collector.total_frames=300")
+    assert train(longer, "dqn", BUILDERS["dqn"])["frames"] == 300
+    steps = [int(float(r.split(",")[0])) for r in
+             (tmp_path / "logs" / "scalars" / "eval" / "return.csv").read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[-1] == 300
+
+
 def test_same_seed_repeats(tmp_path):
     """Relaunching a command with the same seed repeats the run up to float rounding: CPU
     reductions are not bitwise repeatable across processes (about 1e-7 relative per op), and
