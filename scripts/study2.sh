@@ -2,7 +2,8 @@
 # The second study of docs/results.md ("Part two"): does a learned support remove the range
 # choice? Every support strategy against the ways the field picks a range today.
 #
-#   bash scripts/study2.sh [q1|q1_starts|q2|q3|export|report|all ...]     (default: all)
+#   bash scripts/study2.sh [q1|q1_starts|q2|q3|q3_cartpole|q3_pendulum|export|report|all ...]
+#                                                                          (default: all)
 #
 # q1: SAC on Hopper-v5 and Walker2d-v5, 30,000 frames: the two-sided support started at
 #     [-1, 1], [-10, 10] and [-1000, 1000]; MSE; HL-Gauss on the grid [-10, 10], [-100, 100],
@@ -11,7 +12,8 @@
 # q1_starts: AHL-Gaussian and DySEL from [-10, 10] and [-1000, 1000]; target-scaled and
 #     running statistics.
 # q3: reward scale, training rewards x0.01, x1, x100 (env.reward_scale), no retuning: DQN on
-#     CartPole (with C51) and SAC on Pendulum, every method at its default start.
+#     CartPole (with C51; q3_cartpole) and SAC on Pendulum (q3_pendulum), every method at its
+#     default start.
 # q2: DQN on MinAtar Breakout, SpaceInvaders and Asterix, 100,000 frames: two-sided, DySEL,
 #     AHL-Gaussian, SimbaV2 and the first study's methods.
 # export: copies every complete run's run.json and CSV scalars from study2/ into docs/study2/
@@ -61,7 +63,7 @@ q1_starts() {  # the paper's support and DySEL from the wide starts; the heurist
   q1_run loss=target_scaled,running_stats
 }
 
-q3() {
+q3_cartpole() {
   local scale
   for scale in 1 100 0.01; do
     $PY -m recipes.dqn "${COMMON[@]}" env=cartpole "env.reward_scale=$scale" "tag=_x$scale" \
@@ -69,6 +71,10 @@ q3() {
       "seed=$SEEDS" collector.total_frames=12000 env.budget.cpu.eval_every=3000 \
       env.budget.cpu.checkpoint_every=6000 logger.eval_episodes=5 hydra.sweep.dir=study2/q3
   done
+}
+
+q3_pendulum() {
+  local scale
   for scale in 1 100 0.01; do
     $PY -m recipes.sac "${COMMON[@]}" env=pendulum "env.reward_scale=$scale" "tag=_x$scale" \
       loss=mse,hl_gauss,ahl_gauss,two_sided,dysel,target_scaled,simba_v2,running_stats \
@@ -77,6 +83,8 @@ q3() {
       logger.eval_episodes=5 hydra.sweep.dir=study2/q3
   done
 }
+
+q3() { q3_cartpole; q3_pendulum; }
 
 q2() {
   $PY -m recipes.dqn "${COMMON[@]}" env=minatar "env.name=${Q2_GAMES:-Breakout,SpaceInvaders,Asterix}" \
@@ -125,9 +133,10 @@ steps=("$@")
 restore_logs
 for step in "${steps[@]}"; do
   case "$step" in
-    q1|q1_starts|q2|q3|report) "$step" ;;
+    q1|q1_starts|q2|q3|q3_cartpole|q3_pendulum|report) "$step" ;;
     export) export_logs ;;
-    *) echo "unknown step '$step': expected q1, q1_starts, q2, q3, export, report or all" >&2
+    *) echo "unknown step '$step': expected q1, q1_starts, q2, q3, q3_cartpole," \
+         "q3_pendulum, export, report or all" >&2
        exit 2 ;;
   esac
 done
