@@ -51,11 +51,12 @@ start() {  # a cell whose interval starts at [-$2, $2]
   q1_run "loss=$1" "loss.support.v_min=-$2" "loss.support.v_max=$2" "tag=_pm$2"
 }
 
-q1() {  # the claim's cells first: the two-sided support from the narrow and the wide start and
-  # the oracle's grid, then MSE, the middle start and every other method at its default start
-  start two_sided 1; start hl_gauss 100; start two_sided 1000; start hl_gauss 1000
-  start hl_gauss 10; q1_run loss=mse; start two_sided 10
-  start ahl_gauss 1; start dysel 1; q1_run loss=simba_v2
+q1() {  # the claim's cells first: the two-sided support from the narrow and the wide start
+  # against the oracle's grid and MSE, then the middle start and the other methods; the grid's
+  # widest cell last (part one: HL-Gauss on [-1000, 1000] never came near the best cell)
+  start two_sided 1; start hl_gauss 100; start two_sided 1000; start hl_gauss 10
+  q1_run loss=mse; start two_sided 10
+  start dysel 1; start ahl_gauss 1; q1_run loss=simba_v2; start hl_gauss 1000
 }
 
 q1_starts() {  # the paper's support and DySEL from the wide starts; the heuristics
@@ -63,13 +64,15 @@ q1_starts() {  # the paper's support and DySEL from the wide starts; the heurist
   q1_run loss=target_scaled,running_stats
 }
 
-q3_cartpole() {
-  local scale
-  for scale in 1 100 0.01; do
-    $PY -m recipes.dqn "${COMMON[@]}" env=cartpole "env.reward_scale=$scale" "tag=_x$scale" \
-      loss=mse,c51,hl_gauss,ahl_gauss,two_sided,dysel,target_scaled,simba_v2,running_stats \
-      "seed=$SEEDS" collector.total_frames=12000 env.budget.cpu.eval_every=3000 \
-      env.budget.cpu.checkpoint_every=6000 logger.eval_episodes=5 hydra.sweep.dir=study2/q3
+q3_cartpole() {  # one method at a time, at every scale: the learned supports and the fixed
+  # interval first, the heuristics and the other baselines after
+  local loss scale
+  for loss in two_sided hl_gauss dysel target_scaled simba_v2 mse c51 ahl_gauss running_stats; do
+    for scale in 1 100 0.01; do
+      $PY -m recipes.dqn "${COMMON[@]}" env=cartpole "env.reward_scale=$scale" "tag=_x$scale" \
+        "loss=$loss" "seed=$SEEDS" collector.total_frames=12000 env.budget.cpu.eval_every=3000 \
+        env.budget.cpu.checkpoint_every=6000 logger.eval_episodes=5 hydra.sweep.dir=study2/q3
+    done
   done
 }
 
