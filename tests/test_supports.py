@@ -220,6 +220,29 @@ def test_non_finite_targets_are_skipped_and_counted(name, bad):
 
 
 @pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_non_finite_logits_skip_only_the_supports_that_read_them(name):
+    """A NaN logit skips DySEL's update (its objective reads the logits); every other strategy
+    never looks at the logits, so it updates exactly as without them."""
+    with_logits, without = STRATEGIES[name](), STRATEGIES[name]()
+    _feed(with_logits, 3)
+    _feed(without, 3)
+    target, reward = torch.randn(64) * 100, torch.randn(64)
+    logits = torch.randn(64, with_logits.num_bins)
+    logits[5, 2] = float("nan")
+    before = {k: v.clone() for k, v in with_logits.state_dict().items()}
+    with_logits.update(target, reward, logits=logits)
+    if with_logits.uses_logits:
+        assert with_logits.num_skipped_updates.item() == before["num_skipped_updates"].item() + 1
+        for key, value in before.items():
+            if key != "num_skipped_updates":
+                assert torch.equal(with_logits.state_dict()[key], value), key
+    else:
+        without.update(target, reward)
+        for key, value in without.state_dict().items():
+            assert torch.equal(with_logits.state_dict()[key], value), key
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
 def test_eval_mode_freezes_the_interval(name):
     support = STRATEGIES[name]().eval()
     edges = support.edges.clone()

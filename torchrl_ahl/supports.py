@@ -130,6 +130,10 @@ class Support(nn.Module):
         symlog: encode in symlog space.
     """
 
+    #: whether :meth:`update` reads the critic's logits (DySEL); the others never look at them,
+    #: so their updates neither check nor copy the logits
+    uses_logits: bool = False
+
     def __init__(
         self,
         num_bins: int,
@@ -293,8 +297,9 @@ class Support(nn.Module):
         Called once per critic update, before the targets are encoded. ``logits``, the critic's
         predicted logits for the same samples (shape ``target.shape + (num_bins,)``), are used
         only by strategies whose objective involves the critic's cross-entropy
-        (:class:`DySELSupport`); the others ignore them. A batch containing a non-finite value
-        is skipped and counted in ``num_skipped_updates``. No-op in eval mode.
+        (:class:`DySELSupport`, ``uses_logits``); the others ignore them. A batch containing a
+        non-finite value (among the logits only where they are used) is skipped and counted in
+        ``num_skipped_updates``. No-op in eval mode.
         """
         if not self.training:
             return
@@ -305,7 +310,9 @@ class Support(nn.Module):
                 reward = reward.detach()
                 finite = finite & torch.isfinite(reward).all()
                 reward = torch.nan_to_num(reward, nan=0.0, posinf=0.0, neginf=0.0)
-            if logits is not None:
+            if not self.uses_logits:
+                logits = None
+            elif logits is not None:
                 logits = logits.detach()
                 if logits.numel() > 0:
                     # amax propagates NaN: one comparison instead of one per logit
@@ -1052,6 +1059,8 @@ class DySELSupport(IntervalSupport):
         >>> bool(support.v_max < 10.0)
         True
     """
+
+    uses_logits = True
 
     def __init__(
         self,
