@@ -40,3 +40,23 @@ def test_adaptive_support_demo_runs():
     ).stdout
     last = out.strip().splitlines()[-1].split()
     assert last[0] == "3000" and float(last[3]) == 1.0  # every target covered at the end
+
+
+def test_readme_map_names_every_module_of_the_tree():
+    """The README's table of the package ("How the pieces fit") names every module, recipe,
+    analysis script, benchmark, example and script of the tree, and nothing that is gone."""
+    readme = (ROOT / "README.md").read_text()
+    start = readme.index("## How the pieces fit")
+    table = readme[start : readme.index("\n## ", start + 1)]
+    named = set(re.findall(r"`([\w.]+)`", table))
+    tree = {f"torchrl_ahl.{p.stem}" for p in (ROOT / "torchrl_ahl").glob("*.py")} - {
+        "torchrl_ahl.__init__"
+    }
+    for folder, pattern in (
+        ("recipes", "*.py"), ("analysis", "*.py"), ("benchmarks", "*.py"),
+        ("examples", "*.py"), ("scripts", "*.sh"),
+    ):
+        tree |= {p.name for p in (ROOT / folder).glob(pattern)} - {"__init__.py"}
+    assert tree - named == set(), "modules missing from the README's map"
+    files = {n for n in named if n.endswith((".py", ".sh")) or n.startswith("torchrl_ahl.")}
+    assert files - tree == set(), "the README's map names files that do not exist"
