@@ -64,10 +64,10 @@ q1_starts() {  # the paper's support and DySEL from the wide starts; the heurist
   q1_run loss=target_scaled,running_stats
 }
 
-q3_cartpole() {  # one method at a time, at every scale: the learned supports and the fixed
-  # interval first, the heuristics and the other baselines after
+q3_cartpole() {  # one method at a time, at every scale: the learned supports and SimbaV2 (new
+  # in part two) first, then the fixed interval, the heuristics and the other baselines
   local loss scale
-  for loss in two_sided hl_gauss dysel target_scaled simba_v2 mse c51 ahl_gauss running_stats; do
+  for loss in two_sided dysel simba_v2 hl_gauss target_scaled mse c51 ahl_gauss running_stats; do
     for scale in 1 100 0.01; do
       $PY -m recipes.dqn "${COMMON[@]}" env=cartpole "env.reward_scale=$scale" "tag=_x$scale" \
         "loss=$loss" "seed=$SEEDS" collector.total_frames=12000 env.budget.cpu.eval_every=3000 \
