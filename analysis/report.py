@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import zlib
 from collections import defaultdict
 from pathlib import Path
 
@@ -156,7 +157,10 @@ def plot_metric(tasks, name: str, ylabel: str, path: Path, rng, *, log: bool = F
     return True
 
 
-def final_table(tasks, rng) -> str:
+def final_table(tasks, rng, row_seed: int | None = None) -> str:
+    """The final evaluation return of every method per task, with its bootstrap interval drawn
+    from ``rng``, or, with ``row_seed``, from a generator of the row's own (seeded by
+    ``row_seed`` and the row's name), so that a row does not change when rows are added."""
     lines = [
         "| algorithm | environment | method | seeds | final return: mean [95% CI] | IQM |",
         "| --- | --- | --- | ---: | ---: | ---: |",
@@ -172,6 +176,8 @@ def final_table(tasks, rng) -> str:
             if not finals:
                 continue
             x = np.array(finals)
+            if row_seed is not None:
+                rng = np.random.default_rng([row_seed, zlib.crc32(f"{algo}/{env}/{loss}".encode())])
             lo, hi = bootstrap_ci(x, rng)
             rows.append(
                 (
@@ -189,9 +195,11 @@ def make_report(
     out: Path,
     seed: int = 0,
     groups: dict[tuple[str, str, str], list[Path]] | None = None,
+    stable_rows: bool = False,
 ) -> list[Path]:
     """Write the plots and the table for the runs under ``roots`` (or the runs of ``groups``,
-    as :func:`find_runs` returns them) into ``out``."""
+    as :func:`find_runs` returns them) into ``out``; with ``stable_rows`` each row of the table
+    draws its interval from its own generator (see :func:`final_table`)."""
     groups = find_runs(roots) if groups is None else groups
     if not groups:
         raise SystemExit(f"no runs (directories with run.json) under {', '.join(map(str, roots))}")
@@ -213,7 +221,7 @@ def make_report(
         log=True,
     ):
         written.append(out / "projection_error.png")
-    (out / "results.md").write_text(final_table(tasks, rng))
+    (out / "results.md").write_text(final_table(tasks, rng, seed if stable_rows else None))
     written.append(out / "results.md")
     return written
 

@@ -310,7 +310,7 @@ def question(
 ) -> None:
     """Figures and tables of one question (its complete runs in ``groups``)."""
     out = figures / name
-    make_report([], out, groups=groups)
+    make_report([], out, groups=groups, stable_rows=True)
     named[f"{name}_tasks"] = (out / "results.md").read_text()
     if name == "q3":  # one task per environment and reward scale
         groups = {(a, f"{e} x{_split_tag(label)[1][1:]}", _split_tag(label)[0]): runs

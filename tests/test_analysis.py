@@ -224,3 +224,25 @@ def test_study2_report_is_byte_identical_when_rerun(tmp_path):
     assert Path("figures/study2/q1/profiles.png") in outputs[0]
     text = page.read_text()
     assert "old" in text and "two_sided_pm1" in text and "Oracle" in text
+
+
+def test_study2_task_rows_do_not_move_when_a_method_is_added(tmp_path):
+    """Each row of part two's per-task table draws its bootstrap interval from its own
+    generator: adding a cell (a later session's runs) leaves the rows already reported as they
+    were, to the byte, while part one's shared-generator table is unchanged in behaviour."""
+    logs = tmp_path / "logs"
+    for seed in range(8):  # uneven finals: the interval's ends depend on the draws
+        _study2_run(logs, "Hopper-v5", "two_sided_pm1", seed, 90.0 + 31.4159 * seed**1.37)
+
+    def rows(out: Path) -> dict[str, str]:
+        groups = report.find_runs([logs])
+        report.make_report([], out, groups=groups, stable_rows=True)
+        lines = (out / "results.md").read_text().splitlines()[2:]
+        return {line.split("|")[3].strip(): line for line in lines}
+
+    before = rows(tmp_path / "a")
+    for seed in range(8):
+        _study2_run(logs, "Hopper-v5", "mse", seed, 40.0 + 13.7 * seed**1.21)
+    after = rows(tmp_path / "b")
+    assert set(after) == {"two_sided_pm1", "mse"}
+    assert after["two_sided_pm1"] == before["two_sided_pm1"]
