@@ -176,9 +176,12 @@ def final_table(tasks, rng, row_seed: int | None = None) -> str:
             if not finals:
                 continue
             x = np.array(finals)
+            row_rng = rng
             if row_seed is not None:
-                rng = np.random.default_rng([row_seed, zlib.crc32(f"{algo}/{env}/{loss}".encode())])
-            lo, hi = bootstrap_ci(x, rng)
+                row_rng = np.random.default_rng(
+                    [row_seed, zlib.crc32(f"{algo}/{env}/{loss}".encode())]
+                )
+            lo, hi = bootstrap_ci(x, row_rng)
             rows.append(
                 (
                     x.mean(),

@@ -199,8 +199,9 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     run_dir = run_directory(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpointer = Checkpointer(run_dir, keep=cfg.checkpoint.keep)
+    latest = checkpointer.latest()
     logged = last_logged_step(run_dir)
-    if checkpointer.latest() is None and (logged or 0) >= cfg.collector.total_frames > 0:
+    if latest is None and (logged or 0) >= cfg.collector.total_frames > 0:
         print(f"run already complete (its logs end at {logged} frames; no checkpoint)")
         return {"frames": logged}
     device = resolve_device(cfg.device)
@@ -216,7 +217,6 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     reward_scaling = make_reward_scaling(cfg, device)
 
     frames, updates = 0, 0
-    latest = checkpointer.latest()
     if latest is not None:
         state = checkpointer.load(latest, buffer if cfg.checkpoint.save_buffer else None)
         agent.loss.load_state_dict(state["loss"])
