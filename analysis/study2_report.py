@@ -36,6 +36,9 @@ from analysis.report import _figure, _finish_panel, _save, curves, find_runs, ma
 from analysis.study_report import _fmt, _split_tag, fill_blocks, normalised_scores  # noqa: E402
 
 REPS = 2000  # bootstrap resamples (--reps)
+# decimals of normalised scores: D4RL-normalised returns early in training are near 0.1, where two
+# decimals hide differences the intervals resolve
+SCORE = 3
 MARKER = "report2"
 QUESTIONS = {
     "q1": "Q1: SAC, the initial interval",
@@ -120,8 +123,8 @@ def aggregate_table(matrices: dict[str, np.ndarray], reps: int = REPS) -> str:
     for m in sorted(points, key=lambda k: -points[k][0]):
         x = matrices[m]
         lines.append(
-            f"| {m} | {x.shape[0]} x {x.shape[1]} | {_fmt(points[m][0], *cis[m][:, 0])} | "
-            f"{_fmt(points[m][1], *cis[m][:, 1])} |"
+            f"| {m} | {x.shape[0]} x {x.shape[1]} | {_fmt(points[m][0], *cis[m][:, 0], SCORE)} | "
+            f"{_fmt(points[m][1], *cis[m][:, 1], SCORE)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -170,7 +173,7 @@ def claim_table(groups: Groups, scores, tasks: list[str], reps: int = REPS) -> s
     missing = [m for m in cells if m not in matrices]
     lines = [
         f"Oracle (per task the HL-Gauss grid cell of the best mean score, chosen on these runs): "
-        f"{chosen}; its IQM {_fmt(points['oracle'][0], lo, hi)}."
+        f"{chosen}; its IQM {_fmt(points['oracle'][0], lo, hi, SCORE)}."
         + (f" Not yet on every task: {', '.join(missing)}." if missing else ""),
         "",
         "| cell | IQM [95% CI] | IQM >= lower end of the oracle's CI | P(cell > oracle) [95% CI] | "
@@ -187,7 +190,7 @@ def claim_table(groups: Groups, scores, tasks: list[str], reps: int = REPS) -> s
         within = "yes" if points[m][0] >= lo else "no"
         ratio = f"{np.median(ratios):.2f} ({max(ratios):.2f})" if ratios else "-"
         lines.append(
-            f"| {m} | {_fmt(points[m][0], *cis[m][:, 0])} | {within} | "
+            f"| {m} | {_fmt(points[m][0], *cis[m][:, 0], SCORE)} | {within} | "
             f"{_fmt(float(p_points[m]), *np.ravel(p_cis[m]))} | {ratio} |"
         )
     return "\n".join(lines) + "\n"

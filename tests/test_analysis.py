@@ -194,7 +194,7 @@ def test_study2_oracle_and_iqm_against_hand_computation(tmp_path):
     table = study2_report.aggregate_table(
         {"two_sided_pm1": study2_report.as_matrix(scores["two_sided_pm1"], tasks)})
     expected = trim_mean([35 / 40, 5 / 40, 0.8, 1.0], 0.25)
-    assert f"| two_sided_pm1 | 2 x 2 | {expected:.2f} [" in table
+    assert f"| two_sided_pm1 | 2 x 2 | {expected:.3f} [" in table
 
 
 def test_study2_report_is_byte_identical_when_rerun(tmp_path):
