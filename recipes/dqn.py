@@ -34,7 +34,7 @@ from recipes.config import budget
 from recipes.loop import Agent, train
 from recipes.networks import q_network
 from recipes.supports import make_support
-from torchrl_ahl import AHLGaussianDQNLoss, CategoricalQValueActor
+from torchrl_ahl import AHLGaussianDQNLoss, CategoricalQValueActor, break_ties
 from torchrl_ahl.baselines import C51DQNLoss, MSEDQNLoss
 
 
@@ -47,7 +47,10 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> Agent:
     support = make_support(cfg)
     name = cfg.loss.name
     if name == "mse":
-        actor = QValueActor(q_network(cfg, env, num_actions), spec=spec, in_keys=[obs_key])
+        # tied values pick one action (TorchRL's one-hot marks every tied maximum)
+        actor = break_ties(
+            QValueActor(q_network(cfg, env, num_actions), spec=spec, in_keys=[obs_key])
+        )
         loss = MSEDQNLoss(
             actor,
             action_space=spec,
@@ -60,11 +63,13 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> Agent:
         net = nn.Sequential(
             q_network(cfg, env, atoms * num_actions), nn.Unflatten(-1, (atoms, num_actions))
         )
-        actor = DistributionalQValueActor(
-            net,
-            support=torch.linspace(cfg.loss.v_min, cfg.loss.v_max, atoms),
-            spec=spec,
-            in_keys=[obs_key],
+        actor = break_ties(
+            DistributionalQValueActor(
+                net,
+                support=torch.linspace(cfg.loss.v_min, cfg.loss.v_max, atoms),
+                spec=spec,
+                in_keys=[obs_key],
+            )
         )
         loss = C51DQNLoss(actor, gamma=cfg.optim.gamma, delay_value=True)
     else:

@@ -225,3 +225,59 @@ def test_c51_diagnostics_inside_the_support_use_the_double_dqn_action():
     assert out["out_of_range_fraction"].item() == 0.0
     assert out["truncated_mass"].item() == 0.0
     assert out["projection_error"].item() < 1e-5
+
+
+# -- tied action values ---------------------------------------------------------------------------
+
+
+def test_break_ties_picks_the_first_of_tied_actions_and_otherwise_matches_torchrl():
+    """TorchRL's one-hot marks every tied maximum; after break_ties exactly one action is taken
+    (the lowest index, as argmax), and untied values give TorchRL's own action and value."""
+    from torchrl_ahl import break_ties
+
+    theirs, ours = _dqn_actor(), break_ties(_dqn_actor())
+    tied = TensorDict(action_value=torch.tensor([[1.0, 3.0, 3.0, 0.0], [2.0, 2.0, 2.0, 2.0]]),
+                      batch_size=[2])
+    ref = theirs[-1](tied.clone())
+    assert ref["action"].sum(-1).tolist() == [2, 4]  # the behaviour being fixed
+    out = ours[-1](tied.clone())
+    assert out["action"].tolist() == [[0, 1, 0, 0], [1, 0, 0, 0]]
+    assert out["chosen_action_value"].squeeze(-1).tolist() == [3.0, 2.0]
+    data = _data(discrete=True)
+    for key in ("action", "action_value", "chosen_action_value"):
+        torch.testing.assert_close(ours(data.clone())[key], theirs(data.clone())[key])
+
+
+def test_break_ties_lets_c51_train_on_actions_of_a_saturated_critic():
+    """Every logit 0: all actions have the same distribution, hence equal values. TorchRL's
+    actor then writes an all-ones action, on which DistributionalDQNLoss fails (a view error);
+    with break_ties the actor takes action 0, and the loss equals TorchRL's on that action."""
+    from torchrl_ahl import break_ties
+
+    data = _data(discrete=True)
+    saturated = _c51_actor(uniform_target=True)
+    with pytest.raises(RuntimeError):
+        C51DQNLoss(saturated, gamma=GAMMA)(saturated(data.clone()))
+    actor = break_ties(_c51_actor(uniform_target=True))
+    acted = actor(data.clone())
+    assert acted["action"].tolist() == [[1, 0, 0, 0]] * B
+    out = C51DQNLoss(actor, gamma=GAMMA, delay_value=True)(acted.clone())
+    ref = DistributionalDQNLoss(_c51_actor(uniform_target=True), gamma=GAMMA, delay_value=True)(
+        acted.clone())
+    torch.testing.assert_close(out["loss"], ref["loss"])
+    untied = _data(discrete=True, seed=1)
+    torch.testing.assert_close(break_ties(_c51_actor())(untied.clone())["action"],
+                               _c51_actor()(untied.clone())["action"])
+
+
+def test_categorical_actor_takes_one_action_when_decoded_values_tie():
+    """Identical logits for every action decode to equal values: the categorical actor takes
+    exactly one (the first), so the loss selects one action's logits, never a sum of two."""
+    from torchrl_ahl import CategoricalQValueActor, FixedSupport
+
+    support = FixedSupport(-10.0, 10.0, num_bins=ATOMS)
+    net = MLP(in_features=OBS, out_features=N_ACTIONS * ATOMS, num_cells=[16])
+    torch.nn.init.zeros_(net[-1].weight)
+    torch.nn.init.zeros_(net[-1].bias)
+    out = CategoricalQValueActor(net, support, OneHot(N_ACTIONS))(_data(discrete=True))
+    assert out["action"].tolist() == [[1, 0, 0, 0]] * B

@@ -20,6 +20,7 @@ from torchrl_ahl.modules import (
     CategoricalQValueActor,
     CategoricalQValueCritic,
     SupportDecoder,
+    break_ties,
 )
 from torchrl_ahl.objectives import (
     DIAGNOSTIC_KEYS,
@@ -52,6 +53,7 @@ __all__ = [
     "CategoricalQValueActor",
     "CategoricalQValueCritic",
     "SupportDecoder",
+    "break_ties",
     "AdaptiveSupport",
     "FixedSupport",
     "IntervalSupport",

@@ -18,12 +18,14 @@ trained on. TorchRL builds functional parameters from ``named_parameters`` and
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import partial
 
+import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data import TensorSpec
-from torchrl.modules import QValueModule
+from torchrl.modules import DistributionalQValueModule, QValueModule
 
 from torchrl_ahl.supports import Support
 
@@ -33,7 +35,43 @@ __all__ = [
     "CategoricalQValueActor",
     "CategoricalQValueCritic",
     "find_support",
+    "greedy_one_hot",
+    "break_ties",
 ]
+
+
+def greedy_one_hot(value: Tensor) -> Tensor:
+    """One-hot of ``argmax(value, -1)``: exactly one action per row, ties to the lowest index.
+
+    TorchRL's ``QValueModule`` (one-hot action spaces) marks *every* action whose value equals
+    the maximum, so tied values give a multi-hot "action": DQN losses then sum the tied
+    actions' values (or logits) as if they were one, and ``DistributionalDQNLoss`` fails with a
+    view error. Ties are not rare with categorical critics: once the targets lie beyond a
+    fixed support, every action's distribution piles into the top bin and their decoded values
+    become equal to the last bit (C51 on CartPole with rewards x100 hit it within 3,000 frames).
+    """
+    return torch.nn.functional.one_hot(value.argmax(-1), value.shape[-1]).to(torch.long)
+
+
+def _greedy_distributional(module: DistributionalQValueModule, value: Tensor) -> Tensor:
+    return greedy_one_hot(module._support_expected(value))
+
+
+def break_ties(module: nn.Module) -> nn.Module:
+    """Make every TorchRL Q-value module inside ``module`` pick one action when values tie.
+
+    Replaces the one-hot action function of each ``QValueModule`` and
+    ``DistributionalQValueModule`` (TorchRL's actors build theirs inside their constructors)
+    with :func:`greedy_one_hot`; actions without ties are unchanged (a parity test against
+    TorchRL guards this), and so are the other action spaces, whose ``argmax`` already picks
+    one. Returns ``module``, changed in place.
+    """
+    for m in module.modules():
+        if isinstance(m, DistributionalQValueModule):
+            m.action_func_mapping["one_hot"] = partial(_greedy_distributional, m)
+        elif isinstance(m, QValueModule):
+            m.action_func_mapping["one_hot"] = greedy_one_hot
+    return module
 
 
 class SupportDecoder(nn.Module):
@@ -119,7 +157,8 @@ class CategoricalQValueActor(TensorDictSequential):
     ``network`` maps the observation to ``num_actions * num_bins`` features; they are written
     as ``(..., num_actions, num_bins)`` logits under ``logits_key``, decoded into
     ``action_value`` and passed to TorchRL's :class:`~torchrl.modules.QValueModule`, which
-    writes ``action``, ``chosen_action_value`` and ``action_value`` as for a plain DQN.
+    writes ``action``, ``chosen_action_value`` and ``action_value`` as for a plain DQN (with
+    tied values broken to one action, :func:`break_ties`).
 
     Args:
         network: the torso and head, any ``nn.Module``.
@@ -167,7 +206,7 @@ class CategoricalQValueActor(TensorDictSequential):
             TensorDictModule(
                 SupportDecoder(support), in_keys=[logits_key], out_keys=[action_value_key]
             ),
-            QValueModule(spec=spec, action_value_key=action_value_key),
+            break_ties(QValueModule(spec=spec, action_value_key=action_value_key)),
         )
         self.spec = spec
         self.logits_key = logits_key
