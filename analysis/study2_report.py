@@ -315,6 +315,22 @@ def _moving(groups: Groups) -> Groups:
     return {k: v for k, v in groups.items() if _method(k[2]) in MOVING}
 
 
+def _aggregate(
+    groups: Groups, title: str, profiles: Path, reps: int
+) -> tuple[str, dict[str, dict[str, np.ndarray]], list[str]]:
+    """The aggregate table of ``groups`` over all their tasks (a method missing from a task is
+    left out, and named), its performance profiles at ``profiles``, and the scores and tasks."""
+    scores = score_matrices(groups)
+    tasks = sorted({t for s in scores.values() for t in s})
+    matrices = {m: x for m, s in scores.items() if (x := as_matrix(s, tasks)) is not None}
+    partial = sorted(set(scores) - set(matrices))
+    table = aggregate_table(matrices, reps) + (
+        f"\nNot in the aggregate (no complete run yet on some of the {len(tasks)} tasks): "
+        f"{', '.join(partial)}.\n" if partial else "")
+    plot_profiles(matrices, profiles, f"{title} ({len(tasks)} tasks)", reps)
+    return table, scores, tasks
+
+
 def question(
     name: str, groups: Groups, figures: Path, named: dict[str, str], reps: int = REPS
 ) -> None:
@@ -322,20 +338,24 @@ def question(
     out = figures / name
     make_report([], out, groups=groups, stable_rows=True)
     named[f"{name}_tasks"] = (out / "results.md").read_text()
-    if name == "q3":  # one task per environment and reward scale
-        groups = {(a, f"{e} x{_split_tag(label)[1][1:]}", _split_tag(label)[0]): runs
-                  for (a, e, label), runs in groups.items()}
-    scores = score_matrices(groups)
-    tasks = sorted({t for s in scores.values() for t in s})
-    matrices = {m: x for m, s in scores.items() if (x := as_matrix(s, tasks)) is not None}
-    partial = sorted(set(scores) - set(matrices))
-    named[f"{name}_aggregate"] = aggregate_table(matrices, reps) + (
-        f"\nNot in the aggregate (no complete run yet on some of the {len(tasks)} tasks): "
-        f"{', '.join(partial)}.\n" if partial else "")
-    plot_profiles(matrices, out / "profiles.png", f"{QUESTIONS[name]} ({len(tasks)} tasks)",
-                  reps)
-    if name == "q1":
-        named["q1_claim"] = claim_table(groups, scores, tasks, reps)
+    if name != "q3":
+        table, scores, tasks = _aggregate(groups, QUESTIONS[name], out / "profiles.png", reps)
+        named[f"{name}_aggregate"] = table
+        if name == "q1":
+            named["q1_claim"] = claim_table(groups, scores, tasks, reps)
+        return
+    # Q3: one task per reward scale, aggregated per environment (CartPole's and Pendulum's
+    # method lists differ: C51 is DQN only), with a profile figure per environment
+    by_env: dict[str, Groups] = {}
+    for (algo, env, label), runs in groups.items():
+        method, scale = _split_tag(label)
+        by_env.setdefault(env, {})[(algo, f"{env} x{scale[1:]}", method)] = runs
+    parts = []
+    for env, env_groups in sorted(by_env.items()):
+        title = f"{QUESTIONS[name]}, {env}"
+        table, _, _ = _aggregate(env_groups, title, out / f"profiles_{env}.png", reps)
+        parts.append(f"{env}, over its reward scales:\n\n{table}")
+    named["q3_aggregate"] = "\n".join(parts)
 
 
 def main() -> None:

@@ -32,8 +32,9 @@
 # fresh checkout the complete runs' committed logs (docs/study2) are copied back first, so the
 # finished cells are not rerun.
 # STUDY_JOBS (default 2) runs in parallel, one torch thread each; SEEDS (default 0,1,2,3,4),
-# Q1_ENVS (default Hopper-v5,Walker2d-v5) and Q2_GAMES (Breakout,SpaceInvaders,Asterix), Hydra
-# sweep lists, narrow a launch without touching finished runs.
+# Q1_ENVS (default Hopper-v5,Walker2d-v5), Q2_GAMES (Breakout,SpaceInvaders,Asterix) and
+# PENDULUM_LOSSES, Hydra sweep lists, and PENDULUM_SCALES (default "1 100 0.01") narrow a launch
+# without touching finished runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -99,11 +100,11 @@ q3_first() {  # the two-sided support placed on the first batch's targets (no in
   done
 }
 
-q3_pendulum() {
+q3_pendulum() {  # PENDULUM_LOSSES (a Hydra sweep list) and PENDULUM_SCALES narrow a launch
   local scale
-  for scale in 1 100 0.01; do
+  for scale in ${PENDULUM_SCALES:-1 100 0.01}; do
     $PY -m recipes.sac "${COMMON[@]}" env=pendulum "env.reward_scale=$scale" "tag=_x$scale" \
-      loss=mse,hl_gauss,ahl_gauss,two_sided,dysel,target_scaled,simba_v2,running_stats \
+      "loss=${PENDULUM_LOSSES:-mse,hl_gauss,ahl_gauss,two_sided,dysel,target_scaled,simba_v2,running_stats}" \
       "seed=$SEEDS" collector.total_frames=10000 "network.hidden=[128,128]" \
       optim.batch_size=128 env.budget.cpu.eval_every=2500 env.budget.cpu.checkpoint_every=5000 \
       logger.eval_episodes=5 hydra.sweep.dir=study2/q3
