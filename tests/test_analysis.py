@@ -261,3 +261,28 @@ def test_study2_dynamics_tables_keep_every_moving_method_and_start():
     groups = {("dqn", "CartPole-v1", label): [] for label in labels}
     kept = sorted(k[2] for k in study2_report._moving(groups))
     assert kept == ["dysel_x1", "running_stats_x100", "two_sided_first_x0.01", "two_sided_pm1000"]
+
+
+def test_study2_q3_aggregates_each_environment_on_its_own(tmp_path):
+    """Q3's aggregate is per environment: Pendulum cells that only some methods have do not drop
+    CartPole's other methods from CartPole's aggregate. CartPole: mse's finals 10, 20, 30 at
+    both scales over the best final 40 (first evaluations 0) give scores .25, .5, .75 twice,
+    whose IQM (25%-trimmed mean of the six) is 0.5; Pendulum's only method scores 1 everywhere."""
+    from analysis import study2_report
+
+    logs = tmp_path / "q3"
+    for seed, final in enumerate((10.0, 20.0, 30.0)):
+        for scale in ("x1", "x100"):
+            _study2_run(logs, "CartPole-v1", f"mse_{scale}", seed, final)
+            _study2_run(logs, "CartPole-v1", f"two_sided_{scale}", seed, 40.0)
+        _study2_run(logs, "Pendulum-v1", "two_sided_x1", seed, 7.0)
+    named: dict[str, str] = {}
+    groups, _ = study2_report.complete(report.find_runs([logs]))
+    study2_report.question("q3", groups, tmp_path / "figures", named, reps=100)
+    cartpole, pendulum = named["q3_aggregate"].split("Pendulum-v1, over its reward scales:")
+    assert cartpole.startswith("CartPole-v1, over its reward scales:")
+    assert "| mse | 3 x 2 | 0.500 [" in cartpole and "| two_sided | 3 x 2 | 1.000 [" in cartpole
+    assert "| two_sided | 3 x 1 | 1.000 [" in pendulum and "mse" not in pendulum
+    assert "Not in the aggregate" not in named["q3_aggregate"]
+    for env in ("CartPole-v1", "Pendulum-v1"):
+        assert (tmp_path / "figures" / "q3" / f"profiles_{env}.png").stat().st_size > 1000
