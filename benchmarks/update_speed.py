@@ -31,6 +31,7 @@ import time
 import torch
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torchrl._utils import compile_with_warmup
 from torchrl.data import Bounded, OneHot
 from torchrl.modules import MLP, Actor, ConvNet, ProbabilisticActor, QValueActor, TanhNormal
 from torchrl.objectives import DQNLoss, HardUpdate, SACLoss, SoftUpdate, TD3Loss
@@ -247,13 +248,20 @@ def time_algo(
     steps: int,
     methods: tuple[str, ...] = METHODS,
     clock: str = "wall",
+    compile: bool = False,
 ) -> dict[str, list[float]]:
     """Milliseconds per update of each method, one entry per interleaved round, on ``clock``:
     ``"wall"`` (elapsed) or ``"cpu"`` (the process's CPU time, which leaves out the time other
-    processes hold the cores; meant for ``--threads 1``, where no thread waits on another)."""
+    processes hold the cores; meant for ``--threads 1``, where no thread waits on another).
+
+    With ``compile``, every method's whole update (loss, backward, optimizer step, target
+    update) is ``torch.compile``-d after one eager call (TorchRL's ``compile_with_warmup``, as
+    the recipes' ``compile.enabled``), and compiled during the warm-up, before any timing."""
     now = CLOCKS[clock]
     torch.manual_seed(0)
     runners = {m: ALGOS[name](m, bins) for m in methods}
+    if compile:
+        runners = {m: (compile_with_warmup(s, warmup=1), fn) for m, (s, fn) in runners.items()}
     batches = {m: [fn() for _ in range(4)] for m, (_, fn) in runners.items()}
     for m, (step, _) in runners.items():  # warm-up
         for i in range(5):
@@ -304,6 +312,12 @@ def main() -> None:
         help="wall: elapsed time; cpu: the process's CPU time (with --threads 1 on a shared "
         "machine)",
     )
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile every method's update (compiled against compiled; compiling takes "
+        "about 1.5 minutes per method on a 2-core CPU)",
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -312,7 +326,8 @@ def main() -> None:
     methods = tuple(m for m in METHODS if m in args.methods)
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
-        f"{args.repeats} interleaved rounds x {args.steps} updates; {args.clock} ms per update "
+        f"{args.repeats} interleaved rounds x {args.steps} updates"
+        f"{', every update compiled' if args.compile else ''}; {args.clock} ms per update "
         "(median of rounds), per-round ratios as median [first quartile, third quartile]"
     )
     print(
@@ -322,7 +337,9 @@ def main() -> None:
     for name in args.algos:
         bins = args.dqn_bins if name == "dqn" else args.bins
         for line in report(
-            name, bins, time_algo(name, bins, args.repeats, args.steps, methods, args.clock)
+            name,
+            bins,
+            time_algo(name, bins, args.repeats, args.steps, methods, args.clock, args.compile),
         ):
             print(line, flush=True)
 

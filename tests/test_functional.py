@@ -213,3 +213,81 @@ def test_encoding_compiles_fullgraph():
     torch.testing.assert_close(
         two_hot(targets, F.bin_centres(edges)), F.two_hot_probs(targets, F.bin_centres(edges))
     )
+
+
+def _uniform_case(case):
+    """A Hypothesis case of equal bins as ``(v_min, v_max, num_bins, sigma_ratio)``."""
+    y, edges, sigma = case
+    num_bins = len(edges) - 1
+    return y, edges[0], edges[-1], num_bins, sigma * num_bins / (edges[-1] - edges[0])
+
+
+@SETTINGS
+@given(supports_and_targets())
+def test_hl_gauss_uniform_matches_float64_scipy_reference(case):
+    """The equal-bins encoding (standardised edges from the midpoint) gives the general
+    formula's probabilities: scipy's normal CDF in float64, to 1e-10 in float64.
+
+    In float32, against exactly equal bins of the float32 ends, the error is bounded from the
+    roundings: the midpoint ``c`` is rounded by half an ulp (``eps |c| / (sqrt(2) sigma)`` in
+    standardised units), and ``(c - y) k + g_j`` by a few ulps of terms at most ``reach = m /
+    (2 sqrt(2) r) + 5.7`` in size (the clamp): ``dz <= eps (|c| / (sqrt(2) sigma) + 4 reach)``.
+    The density of ``erf`` is at most ``2 / sqrt(pi)``, so twice a bin's mass moves by at most
+    ``(4 / sqrt(pi)) dz`` and, after the normalisation by ``Z``, a probability by at most
+    ``(4 / sqrt(pi)) dz / Z``."""
+    y, v_min, v_max, m, ratio = _uniform_case(case)
+    expected = reference_hl_gauss(y, np.linspace(v_min, v_max, m + 1), ratio * (v_max - v_min) / m)
+    y64 = torch.tensor(y, dtype=torch.float64)
+    got64 = F.hl_gauss_probs_uniform(y64, torch.tensor(v_min, dtype=torch.float64), v_max, m, ratio)
+    np.testing.assert_allclose(got64.numpy(), expected, atol=1e-10)
+    lo32, hi32, y32 = np.float32(v_min), np.float32(v_max), np.float32(y)
+    lo, hi, yy = float(lo32), float(hi32), float(y32)
+    sigma = ratio * (hi - lo) / m
+    expected32 = reference_hl_gauss(yy, np.linspace(lo, hi, m + 1), sigma)
+    got32 = F.hl_gauss_probs_uniform(torch.tensor(y32), torch.tensor(lo32), hi32, m, ratio)
+    assert got32.dtype == torch.float32
+    eps = float(np.finfo(np.float32).eps)
+    reach = m / (2 * math.sqrt(2) * ratio) + 5.7
+    dz = eps * (abs(lo + hi) / 2 / (math.sqrt(2) * sigma) + 4 * reach)
+    total = norm.cdf(hi, yy, sigma) - norm.cdf(lo, yy, sigma)
+    bound = 1e-6 + 4 / math.sqrt(math.pi) * dz / total
+    np.testing.assert_allclose(got32.double().numpy(), expected32, atol=bound)
+
+
+def test_hl_gauss_uniform_far_targets_and_gradients():
+    """Far targets: all the mass in the nearest edge bin (the general encoding's clip at 8
+    sigmas), finite for infinite targets; gradients with respect to the interval agree with
+    finite differences, and with the general encoding's through linspace edges."""
+    lower = torch.tensor(-1.0, dtype=torch.float64, requires_grad=True)
+    upper = torch.tensor(2.0, dtype=torch.float64, requires_grad=True)
+    far = torch.tensor([1e12, -1e12, float("inf"), -float("inf"), 1e3], dtype=torch.float64)
+    p = F.hl_gauss_probs_uniform(far, lower, upper, 30)
+    assert torch.isfinite(p).all()
+    torch.testing.assert_close(p[:, -1], torch.tensor([1.0, 0.0, 1.0, 0.0, 1.0]).double(),
+                               atol=1e-4, rtol=0)
+    targets = torch.tensor([-2.5, -1.0, 0.0, 0.4, 1.9, 3.5], dtype=torch.float64)
+    assert torch.autograd.gradcheck(
+        lambda lo, hi: F.hl_gauss_probs_uniform(targets, lo, hi, 12, 0.6), (lower, upper)
+    )
+    unit = torch.linspace(0.0, 1.0, 13, dtype=torch.float64)
+
+    def general(lo, hi):
+        return F.hl_gauss_probs(targets, lo + (hi - lo) * unit, 0.6 * (hi - lo) / 12)
+
+    for a, b in zip(
+        torch.autograd.grad(F.hl_gauss_probs_uniform(targets, lower, upper, 12, 0.6).pow(2).sum(),
+                            (lower, upper)),
+        torch.autograd.grad(general(lower, upper).pow(2).sum(), (lower, upper)),
+        strict=True,
+    ):
+        torch.testing.assert_close(a, b)
+
+
+def test_gaussian_bin_mass_against_erf_differences():
+    """Twice the mass of each bin is ``erf(z_{i+1}) - erf(z_i)`` (float64, where that difference
+    is exact enough), across the mean, on one side of it, and with an edge exactly at it."""
+    for z in (torch.linspace(-3.0, 2.0, 11), torch.linspace(0.5, 4.0, 8),
+              torch.linspace(-4.0, -0.5, 8), torch.tensor([-1.0, 0.0, 1.0])):
+        z = z.double()
+        expected = torch.erf(z[1:]) - torch.erf(z[:-1])
+        torch.testing.assert_close(F.gaussian_bin_mass(z), expected, rtol=1e-12, atol=1e-15)

@@ -25,6 +25,8 @@ __all__ = [
     "bin_centres",
     "gaussian_bin_mass",
     "hl_gauss_probs",
+    "hl_gauss_probs_uniform",
+    "standard_grid",
     "two_hot_probs",
     "expected_value",
     "projection_error",
@@ -115,17 +117,81 @@ def gaussian_bin_mass(z: Tensor) -> Tensor:
     from the mean (8.5 sigmas, where the tail is below 2e-17) are clipped to 6.
     """
     z = z.clamp(-_Z_MAX, _Z_MAX)
-    # The branches are blends with exact 0/1 weights, never torch.where or comparisons, which
-    # on the CPU cost 5 to 25 times an arithmetic op on tensors this size. ``side`` is +1 on
-    # edges at or above the mean, -1 below; a constant, so that erfc(side * z) = erfc(|z|) has
-    # the derivative of the tail on the edge's side, right at z == 0 too (a target on an edge).
+    # ``side`` is +1 on edges at or above the mean, -1 below; a constant, so that
+    # erfc(side * z) = erfc(|z|) has the derivative of the tail on the edge's side, right at
+    # z == 0 too (a target on an edge). With it twice the CDF at each edge is
+    # 2 Phi(z_j) = (1 + side_j) - side_j * erfc(side_j * z_j), and a bin's mass the difference
+    # of two of them: on a bin with both edges on one side of the mean the sides cancel exactly
+    # and the mass is the difference of the two tails; on the bin that straddles the mean it is
+    # 2 minus both tails. No ``torch.where`` or comparisons (on the CPU 5 to 25 times an
+    # arithmetic op on tensors this size), and as few ops as the formula allows: on small
+    # batches each op's fixed cost, not its arithmetic, is what an update pays.
     side = torch.copysign(torch.ones((), dtype=z.dtype, device=z.device), z).detach()
-    tail = torch.erfc(side * z)  # 2 * P(N beyond z, on z's side)
-    left, right = tail[..., :-1], tail[..., 1:]
-    # a bin with both edges on one side of the mean holds the difference of their tails; the bin
-    # that straddles the mean (side changes) holds 2 minus both tails
-    straddles = 0.5 - 0.5 * (side[..., :-1] * side[..., 1:])
-    return (1.0 - straddles) * (left - right).abs() + straddles * ((2.0 - left) - right)
+    signed_tail = side * torch.erfc(side * z)
+    return (side[..., 1:] - side[..., :-1]) + (signed_tail[..., :-1] - signed_tail[..., 1:])
+
+
+def hl_gauss_probs_uniform(
+    target: Tensor,
+    v_min: Tensor | float,
+    v_max: Tensor | float,
+    num_bins: int,
+    sigma_ratio: float = 0.75,
+) -> Tensor:
+    """:func:`hl_gauss_probs` on ``num_bins`` equal bins of ``[v_min, v_max]`` with
+    ``sigma = sigma_ratio * (v_max - v_min) / num_bins``, computed in standardised coordinates.
+
+    On equal bins the standardised edges are ``z_j = z_c + (j - m / 2) / (sqrt(2) sigma_ratio)``
+    with ``z_c = (c - y) / (sqrt(2) sigma)`` and ``c`` the interval's midpoint: one scalar per
+    target plus a constant grid. The clip of far targets (8 sigmas outside the support, as in
+    :func:`hl_gauss_probs`) becomes a clamp of ``z_c``, exact whatever the rounding of the
+    target; measured from the midpoint, rounding does not grow with the interval's distance
+    from 0 (as it does for edges measured from 0). The encoding takes about
+    half the tensor operations of the general one (on small batches each operation's fixed
+    cost, not its arithmetic, is what an update pays). The same probabilities to float rounding
+    (``tests/test_functional.py`` checks them against :func:`hl_gauss_probs` and against the
+    normal CDF in float64), differentiable with respect to ``v_min`` and ``v_max``.
+
+    Args:
+        target: scalar targets, any shape ``S``.
+        v_min, v_max: the interval, floats or tensors broadcastable to ``S``, ``v_min < v_max``.
+        num_bins: number of bins ``m``, at least 1.
+        sigma_ratio: ``sigma / bin_width``, > 0.
+
+    Returns:
+        probabilities of shape ``broadcast(S, v_min.shape) + (m,)``, in the promoted dtype of
+        ``target`` and the interval (at least float32 internally).
+    """
+    lower = torch.as_tensor(v_min, device=target.device)
+    upper = torch.as_tensor(v_max, device=target.device)
+    if not lower.is_floating_point():
+        lower = lower.to(torch.get_default_dtype())
+    grid = standard_grid(num_bins, sigma_ratio, _compute_dtype(target, lower), target.device)
+    return _uniform_probs(target, lower, upper.to(lower.dtype), grid, sigma_ratio)
+
+
+def standard_grid(
+    num_bins: int, sigma_ratio: float, dtype: torch.dtype = torch.float64, device=None
+) -> Tensor:
+    """The standardised edges ``(j - m / 2) / (sqrt(2) sigma_ratio)``, ``j = 0 .. m``, of ``m``
+    equal bins relative to their midpoint (see :func:`hl_gauss_probs_uniform`)."""
+    grid = (torch.arange(num_bins + 1, dtype=torch.float64) - num_bins / 2) / (_SQRT2 * sigma_ratio)
+    return grid.to(dtype=dtype, device=device)
+
+
+def _uniform_probs(
+    target: Tensor, lower: Tensor, upper: Tensor, grid: Tensor, sigma_ratio: float
+) -> Tensor:
+    """:func:`hl_gauss_probs_uniform` with its grid (:func:`standard_grid`) given, in the compute
+    dtype: a support keeps the grid as a constant."""
+    out_dtype = torch.promote_types(target.dtype, lower.dtype)
+    dtype = _compute_dtype(target, lower)
+    y, lower, upper = target.to(dtype), lower.to(dtype), upper.to(dtype)
+    span = (grid.shape[-1] - 1) / (_SQRT2 * sigma_ratio)  # z_m - z_0
+    reach = _FAR_SIGMAS / _SQRT2 + 0.5 * span  # the nearest edge at most 8 sigmas away
+    zc = ((torch.lerp(lower, upper, 0.5) - y) * (span / (upper - lower))).clamp(-reach, reach)
+    mass = gaussian_bin_mass(zc.unsqueeze(-1) + grid.to(dtype))
+    return (mass / mass.sum(-1, keepdim=True)).to(out_dtype)
 
 
 def two_hot_probs(target: Tensor, centres: Tensor) -> Tensor:

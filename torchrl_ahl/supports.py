@@ -151,6 +151,9 @@ class Support(nn.Module):
         # the hot path casts nothing; see _constant
         unit = torch.linspace(0.0, 1.0, num_bins + 1, dtype=torch.float64)
         self._register_constant("_unit_edges", unit)
+        self._register_constant("_unit_centres", F.bin_centres(unit))
+        # HL-Gauss's standardised edges relative to the midpoint (F.hl_gauss_probs_uniform)
+        self._register_constant("_grid", F.standard_grid(num_bins, self.sigma_ratio))
         self.register_buffer("num_skipped_updates", torch.zeros((), dtype=torch.long))
 
     def _register_constant(self, name: str, value: Tensor) -> None:
@@ -170,11 +173,14 @@ class Support(nn.Module):
         """``(v_min, v_max)`` as tensors, differentiable with respect to the strategy's state."""
         raise NotImplementedError
 
+    # edges and centres as one lerp each (exact at both ends): decoding, encoding and the
+    # diagnostics each need them once per update, and on small batches each op's fixed cost is
+    # what an update pays
     def _edges(self, lower: Tensor, upper: Tensor) -> Tensor:
-        return lower + (upper - lower) * self._constant("_unit_edges", lower.dtype)
+        return torch.lerp(lower, upper, self._constant("_unit_edges", lower.dtype))
 
-    def _sigma(self, lower: Tensor, upper: Tensor) -> Tensor:
-        return self.sigma_ratio * (upper - lower) / self.num_bins
+    def _centres(self, lower: Tensor, upper: Tensor) -> Tensor:
+        return torch.lerp(lower, upper, self._constant("_unit_centres", lower.dtype))
 
     @property
     def v_min(self) -> Tensor:
@@ -195,7 +201,8 @@ class Support(nn.Module):
     @property
     def centres(self) -> Tensor:
         """Bin centres, shape ``(num_bins,)``."""
-        return F.bin_centres(self.edges)
+        lower, upper = self._bounds()
+        return self._centres(lower, upper).detach()
 
     @property
     def bin_width(self) -> Tensor:
@@ -216,14 +223,14 @@ class Support(nn.Module):
         return F.symexp(x) if self.symlog else x
 
     def _probs(self, y: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
-        edges = self._edges(lower, upper)
-        if self.encoding == "hl_gauss":
-            return F.hl_gauss_probs(y, edges, self._sigma(lower, upper))
-        return F.two_hot_probs(y, F.bin_centres(edges))
+        if self.encoding == "hl_gauss":  # equal bins: F.hl_gauss_probs_uniform
+            grid = self._constant("_grid", F._compute_dtype(y, lower))
+            return F._uniform_probs(y, lower, upper, grid, self.sigma_ratio)
+        return F.two_hot_probs(y, self._centres(lower, upper))
 
     def _projection_error(self, target: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
         probs = self._probs(self._to_space(target), lower, upper)
-        represented = (probs * F.bin_centres(self._edges(lower, upper))).sum(-1)
+        represented = F.projection_error(probs, self._centres(lower, upper).to(probs.dtype), 0.0)
         return self._from_space(represented) - target
 
     def encode(self, target: Tensor) -> Tensor:
@@ -255,10 +262,16 @@ class Support(nn.Module):
         return self._truncated_mass(self._to_space(target), lower.detach(), upper.detach())
 
     def _truncated_mass(self, y: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
-        edges = self._edges(lower, upper)
         if self.encoding == "hl_gauss":
-            return F.truncated_mass(y, edges, self._sigma(lower, upper))
-        centres = F.bin_centres(edges)
+            # F.truncated_mass on equal bins: Phi((l_0 - y) / sigma) + Phi((y - l_m) / sigma)
+            # as erfc of the distances to the ends in units of sqrt(2) sigma
+            out_dtype = torch.promote_types(y.dtype, lower.dtype)
+            dtype = F._compute_dtype(y, lower)
+            y, lower, upper = y.to(dtype), lower.to(dtype), upper.to(dtype)
+            scale = (self.num_bins / (math.sqrt(2.0) * self.sigma_ratio)) / (upper - lower)
+            tails = torch.erfc((y - lower) * scale) + torch.erfc((upper - y) * scale)
+            return (0.5 * tails).to(out_dtype)
+        centres = self._centres(lower, upper)
         return ((y < centres[0]) | (y > centres[-1])).to(y.dtype)
 
     def out_of_range(self, target: Tensor) -> Tensor:
@@ -277,7 +290,7 @@ class Support(nn.Module):
             if probs is None:
                 error = self._projection_error(target, lower, upper)
             else:
-                centres = F.bin_centres(self._edges(lower, upper)).to(probs.dtype)
+                centres = self._centres(lower, upper).to(probs.dtype)
                 error = self._from_space(probs.detach() @ centres) - target
             y = self._to_space(target)
             return {
@@ -490,7 +503,6 @@ class AdaptiveSupport(IntervalSupport):
         d_v[:-1] -= v
         d_total = torch.zeros(num_bins + 1, dtype=torch.float64)
         d_total[0], d_total[-1] = -1.0, 1.0
-        self._register_constant("_unit_centres", v)
         self._register_constant("_scaled_edges", k * u)
         self._register_constant("_value_and_total", torch.stack([v, torch.ones_like(v)], -1))
         self._register_constant("_d_value_and_total", torch.stack([d_v, d_total], -1))
@@ -533,9 +545,9 @@ class AdaptiveSupport(IntervalSupport):
         lower, upper = self._bounds_of(log_half_width)
         width = ((upper - lower) / self.num_bins).detach()
         probs = self._probs(target, lower, upper)
-        eps = (probs * F.bin_centres(self._edges(lower, upper))).sum(-1) - target
+        eps = F.projection_error(probs, self._centres(lower, upper), target)
         if self.targets == "outside":
-            centres = F.bin_centres(self._edges(lower, upper)).detach()
+            centres = self._centres(lower, upper).detach()
             outside = (target < centres[..., 0]) | (target > centres[..., -1])
             eps = torch.where(outside, eps, torch.zeros_like(eps))
         return (eps / width).pow(2).mean()
