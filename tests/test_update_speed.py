@@ -1,0 +1,31 @@
+"""The update-speed benchmark: its ratios are medians of per-round ratios with their quartiles,
+and every method's update runs (eagerly; ``--compile`` wraps the same step in TorchRL's
+``compile_with_warmup``, which ``tests/test_compile.py`` covers through the recipes)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import update_speed as bench  # noqa: E402
+
+
+def test_report_gives_the_median_and_quartiles_of_per_round_ratios():
+    # per-round ratios to mse 2, 2, 3, 4: median 2.5, quartiles 2 and 3.25 (inclusive method);
+    # the ratio of the medians (5 / 2) happens to agree, the spread it would hide does not
+    times = {"mse": [1.0, 2.0, 2.0, 2.0], "hl_gauss": [2.0, 4.0, 6.0, 8.0]}
+    lines = bench.report("sac", 11, times)
+    assert lines[1].split()[3:] == ["5.00", "2.500", "[2.000,", "3.250]", "1.000", "[1.000,",
+                                    "1.000]"]
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_every_method_updates(algo):
+    methods = bench.METHODS
+    times = bench.time_algo(algo, 11, repeats=2, steps=1, methods=methods)
+    assert set(times) == set(methods)
+    assert all(len(t) == 2 and min(t) > 0 for t in times.values())
