@@ -443,7 +443,7 @@ class AdaptiveSupport(IntervalSupport):
     - optimiser: plain gradient descent with the gradient clipped to ``[-max_grad, max_grad]``,
       no optimiser state;
     - far-away targets: the encoding keeps its gradient alive where ``Z`` underflows (see
-      :func:`torchrl_ahl.functional.hl_gauss_probs`);
+      :func:`torchrl_ahl.functional.hl_gauss_probs_uniform`);
     - which targets drive the interval: ``targets="all"`` (the default) is the paper's
       objective, the mean squared projection error of every target. ``targets="outside"`` is a
       variant that counts only the targets beyond the outer bin centres ``c_1`` and ``c_m``
