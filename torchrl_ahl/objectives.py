@@ -107,26 +107,28 @@ def summarise_diagnostics(
     ``nonfinite_target_fraction``. No host sync.
     """
     target = target.detach()
-    zero = torch.zeros((), dtype=target.dtype, device=target.device)
-    inf = torch.full((), float("inf"), dtype=target.dtype, device=target.device)
     nonfinite = (~finite).to(target.dtype)
     values = {
         **values,
-        "target_min": torch.where(finite, target, inf).min(),
-        "target_max": torch.where(finite, target, -inf).max(),
+        "target_min": torch.where(finite, target, float("inf")).min(),
+        "target_max": torch.where(finite, target, -float("inf")).max(),
     }
-    per_target = {k: torch.where(finite, v, zero) for k, v in per_target.items()}
+    if not per_target:  # MSE's losses: the target range only
+        if reduction == "none":
+            return {k: v.expand(target.shape) for k, v in values.items()}
+        return values
+    # one (k, batch) tensor for the k per-target diagnostics: one select and one sum, not k
+    names = list(per_target)
+    stacked = torch.where(finite, torch.stack([per_target[k] for k in names]), 0.0)
     if reduction == "none":
         out = {k: v.expand(target.shape) for k, v in values.items()}
-        out.update(per_target)
-        if per_target:
-            out["nonfinite_target_fraction"] = nonfinite
+        out.update(zip(names, stacked.unbind(0), strict=True))
+        out["nonfinite_target_fraction"] = nonfinite
         return out
     count = finite.sum().clamp_min(1).to(target.dtype)
     out = dict(values)
-    out.update({k: v.sum() / count for k, v in per_target.items()})
-    if per_target:
-        out["nonfinite_target_fraction"] = nonfinite.mean()
+    out.update(zip(names, (stacked.sum(-1) / count).unbind(0), strict=True))
+    out["nonfinite_target_fraction"] = nonfinite.mean()
     return out
 
 

@@ -380,11 +380,15 @@ class IntervalSupport(Support):
 
     @torch.no_grad()
     def _set_interval(self, lower: Tensor, upper: Tensor, accept: Tensor) -> None:
-        # keep v_min < v_max whatever the heuristic produced
-        middle = 0.5 * (lower + upper)
-        half = (0.5 * (upper - lower)).clamp_min(_MIN_HALF_WIDTH)
-        self.lower.copy_(torch.where(accept, middle - half, self.lower))
-        self.upper.copy_(torch.where(accept, middle + half, self.upper))
+        self._set_centred(torch.lerp(lower, upper, 0.5), 0.5 * (upper - lower), accept)
+
+    @torch.no_grad()
+    def _set_centred(self, centre: Tensor, half: Tensor, accept: Tensor) -> None:
+        """The interval ``[centre - half, centre + half]``, where ``accept``; ``half`` at least
+        ``_MIN_HALF_WIDTH``, so that ``v_min < v_max`` whatever the strategy produced."""
+        half = half.clamp_min(_MIN_HALF_WIDTH)
+        self.lower.copy_(torch.where(accept, centre - half, self.lower))
+        self.upper.copy_(torch.where(accept, centre + half, self.upper))
 
     def extra_repr(self) -> str:
         return (
@@ -524,7 +528,7 @@ class AdaptiveSupport(IntervalSupport):
     @property
     def centre(self) -> Tensor:
         """Centre ``c`` of the support."""
-        return 0.5 * (self.lower + self.upper)
+        return torch.lerp(self.lower, self.upper, 0.5)
 
     @property
     def half_width(self) -> Tensor:
@@ -591,7 +595,7 @@ class AdaptiveSupport(IntervalSupport):
             g = torch.exp(-z * z)
             d_mass_v, d_total = (g @ self._constant("_d_value_and_total", t.dtype)).unbind(-1)
             d_value = (-2.0 * k / math.sqrt(math.pi)) * (d_mass_v - value * d_total) / total
-            d_value = torch.where(t.abs() < t_max, d_value, torch.zeros_like(d_value))
+            d_value = d_value * (t.abs() < t_max)  # a target clipped 8 sigmas out: G' = 0
         else:
             value = t.clamp(-outer, outer)
             d_value = (t.abs() < outer).to(t.dtype)
@@ -625,7 +629,7 @@ class AdaptiveSupport(IntervalSupport):
             centre = self.centre
             if self.track_centre:
                 centre = torch.lerp(centre, target.mean(), self.centre_momentum)
-            self._set_interval(centre - half, centre + half, accept)
+            self._set_centred(centre, half, accept)
             self.num_updates.add_(accept.long())
 
     def extra_repr(self) -> str:
