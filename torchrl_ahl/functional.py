@@ -31,6 +31,7 @@ __all__ = [
     "expected_value",
     "projection_error",
     "truncated_mass",
+    "outside_mass",
     "symlog",
     "symexp",
 ]
@@ -249,14 +250,20 @@ def truncated_mass(target: Tensor, edges: Tensor, sigma: Tensor | float) -> Tens
     Computed as ``Phi((l_0 - y) / sigma) + Phi((y - l_m) / sigma)``, which is exact both inside
     the support (two small tails) and far outside it (one tail close to 1).
     """
-    out_dtype = torch.promote_types(target.dtype, edges.dtype)
-    dtype = _compute_dtype(target, edges)
-    y = target.to(dtype)
-    edges = edges.to(dtype)
-    sigma = torch.as_tensor(sigma, dtype=dtype, device=edges.device)
-    lower = torch.special.ndtr((edges[..., 0] - y) / sigma)
-    upper = torch.special.ndtr((y - edges[..., -1]) / sigma)
-    return (lower + upper).to(out_dtype)
+    sigma = torch.as_tensor(sigma, dtype=_compute_dtype(target, edges), device=edges.device)
+    return outside_mass(target, edges[..., 0], edges[..., -1], 1.0 / (_SQRT2 * sigma))
+
+
+def outside_mass(target: Tensor, lower: Tensor, upper: Tensor, scale: Tensor | float) -> Tensor:
+    """:func:`truncated_mass` from the interval's ends and ``scale = 1 / (sqrt(2) sigma)``:
+    ``(erfc((y - l_0) scale) + erfc((l_m - y) scale)) / 2``, i.e.
+    ``Phi((l_0 - y) / sigma) + Phi((y - l_m) / sigma)`` (a support passes the scale of its
+    equal bins without building the edges)."""
+    out_dtype = torch.promote_types(target.dtype, lower.dtype)
+    dtype = _compute_dtype(target, lower)
+    y, lower, upper = target.to(dtype), lower.to(dtype), upper.to(dtype)
+    tails = torch.erfc((y - lower) * scale) + torch.erfc((upper - y) * scale)
+    return (0.5 * tails).to(out_dtype)
 
 
 def symlog(x: Tensor) -> Tensor:

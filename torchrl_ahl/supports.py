@@ -228,10 +228,13 @@ class Support(nn.Module):
             return F._uniform_probs(y, lower, upper, grid, self.sigma_ratio)
         return F.two_hot_probs(y, self._centres(lower, upper))
 
+    def _represented(self, probs: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
+        """The value the histogram ``probs`` represents, ``sum_i p_i c_i`` (in target space)."""
+        return self._from_space(probs @ self._centres(lower, upper).to(probs.dtype))
+
     def _projection_error(self, target: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
         probs = self._probs(self._to_space(target), lower, upper)
-        represented = F.projection_error(probs, self._centres(lower, upper).to(probs.dtype), 0.0)
-        return self._from_space(represented) - target
+        return self._represented(probs, lower, upper) - target
 
     def encode(self, target: Tensor) -> Tensor:
         """Target probabilities, shape ``target.shape + (num_bins,)``."""
@@ -262,15 +265,9 @@ class Support(nn.Module):
         return self._truncated_mass(self._to_space(target), lower.detach(), upper.detach())
 
     def _truncated_mass(self, y: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
-        if self.encoding == "hl_gauss":
-            # F.truncated_mass on equal bins: Phi((l_0 - y) / sigma) + Phi((y - l_m) / sigma)
-            # as erfc of the distances to the ends in units of sqrt(2) sigma
-            out_dtype = torch.promote_types(y.dtype, lower.dtype)
-            dtype = F._compute_dtype(y, lower)
-            y, lower, upper = y.to(dtype), lower.to(dtype), upper.to(dtype)
+        if self.encoding == "hl_gauss":  # 1 / (sqrt(2) sigma) of equal bins
             scale = (self.num_bins / (math.sqrt(2.0) * self.sigma_ratio)) / (upper - lower)
-            tails = torch.erfc((y - lower) * scale) + torch.erfc((upper - y) * scale)
-            return (0.5 * tails).to(out_dtype)
+            return F.outside_mass(y, lower, upper, scale)
         centres = self._centres(lower, upper)
         return ((y < centres[0]) | (y > centres[-1])).to(y.dtype)
 
@@ -290,8 +287,7 @@ class Support(nn.Module):
             if probs is None:
                 error = self._projection_error(target, lower, upper)
             else:
-                centres = self._centres(lower, upper).to(probs.dtype)
-                error = self._from_space(probs.detach() @ centres) - target
+                error = self._represented(probs.detach(), lower, upper) - target
             y = self._to_space(target)
             return {
                 "v_min": lower,
