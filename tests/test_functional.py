@@ -291,3 +291,18 @@ def test_gaussian_bin_mass_against_erf_differences():
         z = z.double()
         expected = torch.erf(z[1:]) - torch.erf(z[:-1])
         torch.testing.assert_close(F.gaussian_bin_mass(z), expected, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_finite_checks_match_torch_isfinite(dtype):
+    info = torch.finfo(dtype)
+    x = torch.tensor(
+        [0.0, -0.0, 1.5, -info.max, info.max, info.tiny / 4]
+        + [float("nan"), float("inf"), -float("inf")],
+        dtype=dtype,
+    )
+    assert torch.equal(F._finite(x), torch.isfinite(x))
+    for i in range(len(x)):  # one element at a time among finite ones: the sum must not overflow
+        batch = torch.cat([torch.full((7,), info.max, dtype=dtype), x[i : i + 1]])
+        assert F._all_finite(batch).item() == torch.isfinite(batch).all().item(), x[i]
+    assert F._all_finite(torch.empty(0, dtype=dtype)).item()

@@ -98,7 +98,9 @@ def test_output_has_losses_and_diagnostics(algo):
 
 
 class RecordingSupport(FixedSupport):
-    """A fixed support that remembers the targets its loss handed it."""
+    """A fixed support that remembers the targets (and rewards) its loss handed it."""
+
+    uses_rewards = True
 
     def _update(self, target, reward, accept, logits=None):
         self.__dict__["seen"] = (target.clone(), None if reward is None else reward.clone())
@@ -404,3 +406,58 @@ def test_double_dqn_uses_online_argmax_and_target_values():
         logits = (cur["action_value_logits"] * data["action"].unsqueeze(-1)).sum(-2)
         expected = -(support.encode(target) * torch.log_softmax(logits, -1)).sum(-1)
     torch.testing.assert_close(out["loss"], expected)
+
+
+ENSEMBLE_CALL = {"sac": "_vmap_qnetworkN0", "td3": "_vmap_qvalue_network00"}
+
+
+@pytest.mark.parametrize("algo", sorted(ENSEMBLE_CALL))
+def test_ensemble_logits_are_decoded_outside_vmap_to_the_same_entries(algo):
+    """SAC and TD3 call their critic ensemble through a vmapped function; with a
+    CategoricalQValueCritic only the network runs under vmap and the stacked logits are decoded
+    after it. The entries must be those of TorchRL's own vmapped call of the whole critic."""
+    from torchrl.objectives.utils import _vmap_func
+
+    loss = LOSSES[algo](FixedSupport(-3.0, 3.0, BINS))
+    critic, params = loss.qvalue_network, loss.qvalue_network_params
+    data = _data().select(*critic.in_keys)
+    in_dims = (None, 0) if algo == "sac" else (0, 0)
+    if algo == "td3":
+        data = data.expand(loss.num_qvalue_nets, *data.batch_size)
+    decoder = critic.module[1].module
+    batched = []
+    original = type(decoder).forward
+
+    def recording(self, logits):
+        batched.append(torch._C._functorch.is_batchedtensor(logits))
+        return original(self, logits)
+
+    type(decoder).forward = recording
+    try:
+        ours = getattr(loss, ENSEMBLE_CALL[algo])(data.clone(), params)
+        torchrl = _vmap_func(critic, in_dims, randomness=loss.vmap_randomness)(data.clone(), params)
+    finally:
+        type(decoder).forward = original
+    assert batched == [False, True]  # ours decoded the plain stacked logits, TorchRL's per member
+    for key in ("state_action_value_logits", "state_action_value"):
+        assert ours[key].shape[0] == loss.num_qvalue_nets
+        torch.testing.assert_close(ours[key], torchrl[key], rtol=0, atol=0)
+
+
+def test_a_critic_of_another_shape_keeps_torchrls_vmapped_call():
+    support = FixedSupport(-3.0, 3.0, BINS)
+    net = mlp(OBS + ACT, BINS, 16)
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    critic = TensorDictSequential(
+        TensorDictModule(net, ["observation", "action"], ["state_action_value_logits"]),
+        TensorDictModule(
+            SupportDecoder(support, keepdim=True),
+            ["state_action_value_logits"],
+            ["state_action_value"],
+        ),
+    )
+    loss = _sac(support, critic=critic)
+    assert loss._decoded_after_vmap(loss._vmap_qnetworkN0, (None, 0)) is loss._vmap_qnetworkN0
+    out = _call(loss, _data())
+    assert torch.isfinite(out["loss_qvalue"])

@@ -211,15 +211,48 @@ def test_non_finite_targets_are_skipped_and_counted(name, bad):
     target = torch.randn(64) * 100
     target[7] = bad
     support.update(target, torch.randn(64))
-    reward = torch.randn(64)
-    reward[3] = bad
-    support.update(torch.randn(64) * 100, reward)
     after = support.state_dict()
-    assert after["num_skipped_updates"].item() == before["num_skipped_updates"].item() + 2
+    assert after["num_skipped_updates"].item() == before["num_skipped_updates"].item() + 1
     for key, value in before.items():
         if key != "num_skipped_updates":
             assert torch.equal(after[key], value), key
     assert torch.isfinite(support.edges).all()
+
+
+def _assert_skipped_or_unaffected(support, reads: bool, before: dict, clean) -> None:
+    """``support`` got a batch with one non-finite input: skipped and counted if it ``reads``
+    that input, otherwise in exactly the state of ``clean``, which got the batch without it."""
+    if reads:
+        assert support.num_skipped_updates.item() == before["num_skipped_updates"].item() + 1
+        for key, value in before.items():
+            if key != "num_skipped_updates":
+                assert torch.equal(support.state_dict()[key], value), key
+    else:
+        for key, value in clean.state_dict().items():
+            assert torch.equal(support.state_dict()[key], value), key
+    assert torch.isfinite(support.edges).all()
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_rewards_skip_only_the_supports_that_read_them(name, bad):
+    """A non-finite reward skips the reward heuristics' update (``uses_rewards``); the other
+    strategies never read the rewards, so they update exactly as with finite ones."""
+    support, clean = STRATEGIES[name](), STRATEGIES[name]()
+    _feed(support, 3)
+    _feed(clean, 3)
+    before = {k: v.clone() for k, v in support.state_dict().items()}
+    target, reward = torch.randn(64) * 100, torch.randn(64)
+    bad_reward = reward.clone()
+    bad_reward[3] = bad
+    support.update(target, bad_reward)
+    clean.update(target, reward)
+    _assert_skipped_or_unaffected(support, support.uses_rewards, before, clean)
+
+
+def test_only_the_reward_heuristics_read_rewards():
+    readers = {name for name, make in STRATEGIES.items() if make().uses_rewards}
+    assert readers == {"reward_range", "reward_norm"}
 
 
 @pytest.mark.parametrize("name", sorted(STRATEGIES))
@@ -234,15 +267,8 @@ def test_non_finite_logits_skip_only_the_supports_that_read_them(name):
     logits[5, 2] = float("nan")
     before = {k: v.clone() for k, v in with_logits.state_dict().items()}
     with_logits.update(target, reward, logits=logits)
-    if with_logits.uses_logits:
-        assert with_logits.num_skipped_updates.item() == before["num_skipped_updates"].item() + 1
-        for key, value in before.items():
-            if key != "num_skipped_updates":
-                assert torch.equal(with_logits.state_dict()[key], value), key
-    else:
-        without.update(target, reward)
-        for key, value in without.state_dict().items():
-            assert torch.equal(with_logits.state_dict()[key], value), key
+    without.update(target, reward)
+    _assert_skipped_or_unaffected(with_logits, with_logits.uses_logits, before, without)
 
 
 @pytest.mark.parametrize("name", sorted(STRATEGIES))

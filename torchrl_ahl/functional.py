@@ -117,7 +117,11 @@ def gaussian_bin_mass(z: Tensor) -> Tensor:
     ``1 - erf``), so it keeps its relative precision far into the tails. Edges further than 6
     from the mean (8.5 sigmas, where the tail is below 2e-17) are clipped to 6.
     """
-    z = z.clamp(-_Z_MAX, _Z_MAX)
+    return _bin_mass_of_clamped(z.clamp(-_Z_MAX, _Z_MAX))
+
+
+def _bin_mass_of_clamped(z: Tensor) -> Tensor:
+    """:func:`gaussian_bin_mass` of edges already clamped to ``+-_Z_MAX``."""
     # ``side`` is +1 on edges at or above the mean, -1 below; a constant, so that
     # erfc(side * z) = erfc(|z|) has the derivative of the tail on the edge's side, right at
     # z == 0 too (a target on an edge). With it twice the CDF at each edge is
@@ -129,7 +133,9 @@ def gaussian_bin_mass(z: Tensor) -> Tensor:
     # batches each op's fixed cost, not its arithmetic, is what an update pays.
     side = torch.copysign(torch.ones((), dtype=z.dtype, device=z.device), z).detach()
     signed_tail = side * torch.erfc(side * z)
-    return (side[..., 1:] - side[..., :-1]) + (signed_tail[..., :-1] - signed_tail[..., 1:])
+    # diff(side) - diff(tail): the sides' jump (0 or 2) and the tails' difference, bitwise the
+    # same as slicing both by hand, in 3 calls instead of 7
+    return torch.diff(side, dim=-1) - torch.diff(signed_tail, dim=-1)
 
 
 def hl_gauss_probs_uniform(
@@ -274,3 +280,15 @@ def symlog(x: Tensor) -> Tensor:
 def symexp(x: Tensor) -> Tensor:
     """Inverse of :func:`symlog`: ``sign(x) * (exp(|x|) - 1)``."""
     return torch.sign(x) * torch.expm1(x.abs())
+
+
+def _finite(x: Tensor) -> Tensor:
+    """``torch.isfinite(x)`` in 2 ops instead of 4: ``x - x`` is exactly 0 for every finite
+    float and NaN for infinities and NaN."""
+    return (x - x) == 0
+
+
+def _all_finite(x: Tensor) -> Tensor:
+    """``torch.isfinite(x).all()`` (a boolean scalar, no host sync) in 3 ops instead of 5: the
+    sum of ``x - x`` is 0 exactly when no element is infinite or NaN."""
+    return (x - x).sum() == 0

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from functools import partial
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
@@ -281,6 +282,23 @@ class CategoricalQValueCritic(TensorDictSequential):
     def support(self) -> Support:
         """The support decoding this critic's logits."""
         return find_support(self)
+
+    def forward_logits(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The first half of :meth:`forward`: the network's logits, written into
+        ``tensordict``, not decoded."""
+        return self.module[0](tensordict)
+
+    def forward_value(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The second half of :meth:`forward`: the logits in ``tensordict`` decoded into its
+        value entry. ``forward_value(forward_logits(td))`` is ``forward(td)``; the losses call
+        the halves apart so that an ensemble's logits, computed under ``vmap``, are decoded once
+        for all its members outside it."""
+        return self.module[1](tensordict)
+
+    def _splits_like_forward(self) -> bool:
+        # TensorDictSequential's forward is the two halves in order only when it writes into
+        # its input (inplace None, the default, or True) and returns every entry (the default)
+        return self.inplace in (None, True) and not self._select_before_return
 
 
 def find_support(module: nn.Module) -> Support | None:

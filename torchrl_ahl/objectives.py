@@ -42,6 +42,7 @@ The baselines (TorchRL's MSE losses and C51 with the same diagnostics) are in
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -51,9 +52,10 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.envs.utils import step_mdp
 from torchrl.objectives import DQNLoss, SACLoss, TD3Loss
-from torchrl.objectives.utils import _select_action_value
+from torchrl.objectives.utils import _select_action_value, _vmap_func
 
-from torchrl_ahl.modules import find_support
+from torchrl_ahl import functional as F
+from torchrl_ahl.modules import CategoricalQValueCritic, find_support
 from torchrl_ahl.supports import Support
 
 __all__ = [
@@ -165,7 +167,7 @@ class _CategoricalCriticMixin:
         so it neither trains the critic nor poisons its gradients.
         """
         target = target.detach()
-        finite = torch.isfinite(target)
+        finite = F._finite(target)
         safe_target = torch.where(finite, target, torch.zeros_like(target))
         probs = self.support.encode(safe_target)
         loss = -(probs * torch.log_softmax(logits, dim=-1)).sum(-1)
@@ -195,6 +197,28 @@ class _CategoricalCriticMixin:
 
     def _critic_module(self) -> tuple[nn.Module, TensorDictBase]:
         return self.qvalue_network, self.qvalue_network_params
+
+    def _decoded_after_vmap(self, vmapped: Callable, *in_dims) -> Callable:
+        """The ensemble's vmapped critic call that TorchRL's ``_make_vmap`` built
+        (``_vmap_func(qvalue_network, *in_dims)``), for a :class:`CategoricalQValueCritic`
+        with only its network under ``vmap`` and the stacked logits decoded once after it:
+        the same entries, without the decoder's ops each paying vmap's per-op cost (SAC and
+        TD3 call the ensemble 3 times per update). Any other critic: ``vmapped`` unchanged."""
+        critic = self.qvalue_network
+        if not (isinstance(critic, CategoricalQValueCritic) and critic._splits_like_forward()):
+            return vmapped
+        logits = _vmap_func(
+            critic,
+            *in_dims,
+            func="forward_logits",
+            randomness=self.vmap_randomness,
+            pseudo_vmap=self.deactivate_vmap,
+        )
+
+        def critic_call(tensordict: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
+            return critic.forward_value(logits(tensordict, params))
+
+        return critic_call
 
     def critic_state_dict(self, member: int = 0) -> dict[str, Tensor]:
         """The trained critic's ``state_dict``: the weights of ensemble member ``member`` (the
@@ -274,7 +298,7 @@ class DQNTargetMixin:
         # would corrupt the replay buffer's sum tree)
         with torch.no_grad():
             priority = (pred - target).pow(2)
-            priority = torch.where(torch.isfinite(priority), priority, torch.zeros_like(priority))
+            priority = torch.nan_to_num(priority, nan=0.0, posinf=0.0, neginf=0.0)
             priority = priority.unsqueeze(-1)
         if tensordict.device is not None:
             priority = priority.to(tensordict.device)
@@ -472,6 +496,10 @@ class AHLGaussianSACLoss(_CategoricalCriticMixin, SACLoss):
         self._init_support(qvalue_network, support)
         self.__dict__["_pending_diagnostics"] = None
 
+    def _make_vmap(self) -> None:
+        super()._make_vmap()
+        self._vmap_qnetworkN0 = self._decoded_after_vmap(self._vmap_qnetworkN0, (None, 0))
+
     @property
     def out_keys(self):
         if self._out_keys is None:
@@ -501,7 +529,7 @@ class AHLGaussianSACLoss(_CategoricalCriticMixin, SACLoss):
             tensordict, logits, target_value, weights
         )
         td_error = (pred_val - target_value).abs().detach().max(0)[0]
-        td_error = torch.where(torch.isfinite(td_error), td_error, torch.zeros_like(td_error))
+        td_error = torch.nan_to_num(td_error, nan=0.0, posinf=0.0, neginf=0.0)
         # SACLoss.forward keeps only td_error of this metadata: the rest waits for forward
         self.__dict__["_pending_diagnostics"] = diagnostics
         return loss_qval, {"td_error": td_error}
@@ -585,6 +613,10 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
         super().__init__(actor_network, qvalue_network, **kwargs)
         self._init_support(qvalue_network, support)
 
+    def _make_vmap(self) -> None:
+        super()._make_vmap()
+        self._vmap_qvalue_network00 = self._decoded_after_vmap(self._vmap_qvalue_network00)
+
     def value_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
         """Cross-entropy of each critic's logits against the encoded clipped double-Q target."""
         # torchrl 0.15.0 TD3Loss.value_loss (torchrl/objectives/td3.py), with: the support
@@ -630,7 +662,7 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
         )
         td_error = (current_qvalue - target_value).pow(2).detach()
         metadata = {
-            "td_error": torch.where(torch.isfinite(td_error), td_error, torch.zeros_like(td_error)),
+            "td_error": torch.nan_to_num(td_error, nan=0.0, posinf=0.0, neginf=0.0),
             "next_state_value": next_target_qvalue.detach(),
             "pred_value": current_qvalue.detach(),
             "target_value": target_value.detach(),

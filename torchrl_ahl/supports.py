@@ -16,9 +16,9 @@ Strategies:
   :class:`NormalisedRewardSupport`, :class:`RunningStatsSupport`: the non-learning heuristics
   the AHL paper compares against (its methods 1 to 3) and a running-statistics rule.
 
-Non-finite targets (or rewards) never corrupt a support: a batch containing one is skipped
-whole, and counted in the ``num_skipped_updates`` buffer. The check is done on the device
-(``torch.where``), without a host sync.
+Non-finite targets (or rewards, where a strategy reads them) never corrupt a support: a batch
+containing one is skipped whole, and counted in the ``num_skipped_updates`` buffer. The check
+is done on the device (``torch.where``), without a host sync.
 """
 
 from __future__ import annotations
@@ -133,6 +133,9 @@ class Support(nn.Module):
     #: whether :meth:`update` reads the critic's logits (DySEL); the others never look at them,
     #: so their updates neither check nor copy the logits
     uses_logits: bool = False
+    #: whether :meth:`update` reads the rewards (the reward heuristics); the others ignore them
+    #: (a non-finite reward reaches them through a non-finite target anyway)
+    uses_rewards: bool = False
 
     def __init__(
         self,
@@ -306,18 +309,21 @@ class Support(nn.Module):
         Called once per critic update, before the targets are encoded. ``logits``, the critic's
         predicted logits for the same samples (shape ``target.shape + (num_bins,)``), are used
         only by strategies whose objective involves the critic's cross-entropy
-        (:class:`DySELSupport`, ``uses_logits``); the others ignore them. A batch containing a
-        non-finite value (among the logits only where they are used) is skipped and counted in
+        (:class:`DySELSupport`, ``uses_logits``), and ``reward`` only by the reward heuristics
+        (``uses_rewards``); the others ignore them. A batch containing a non-finite value (among
+        the rewards and the logits only where they are used) is skipped and counted in
         ``num_skipped_updates``. No-op in eval mode.
         """
         if not self.training:
             return
         with torch.no_grad():
             target = target.detach()
-            finite = torch.isfinite(target).all()
-            if reward is not None:
+            finite = F._all_finite(target)
+            if not self.uses_rewards:
+                reward = None
+            elif reward is not None:
                 reward = reward.detach()
-                finite = finite & torch.isfinite(reward).all()
+                finite = finite & F._all_finite(reward)
                 reward = torch.nan_to_num(reward, nan=0.0, posinf=0.0, neginf=0.0)
             if not self.uses_logits:
                 logits = None
@@ -328,7 +334,7 @@ class Support(nn.Module):
                     finite = finite & torch.isfinite(logits.abs().amax())
                 logits = torch.nan_to_num(logits, nan=0.0, posinf=0.0, neginf=0.0)
             target = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0)
-            self.num_skipped_updates.add_((~finite).long())
+            self.num_skipped_updates.add_(~finite)
         self._update(self._to_space(target), reward, finite, logits)
 
     def _update(
@@ -504,8 +510,11 @@ class AdaptiveSupport(IntervalSupport):
         d_total = torch.zeros(num_bins + 1, dtype=torch.float64)
         d_total[0], d_total[-1] = -1.0, 1.0
         self._register_constant("_scaled_edges", k * u)
-        self._register_constant("_value_and_total", torch.stack([v, torch.ones_like(v)], -1))
-        self._register_constant("_d_value_and_total", torch.stack([d_v, d_total], -1))
+        self._register_constant("_half_centres", v)
+        # with dM_i / dt's factor -2 k / sqrt(pi) folded in (support_loss_grad)
+        d_scale = -2.0 * k / math.sqrt(math.pi)
+        self._register_constant("_d_value", d_scale * d_v)
+        self._register_constant("_d_total", d_scale * d_total)
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
 
     def _bounds_of(self, log_half_width: Tensor) -> tuple[Tensor, Tensor]:
@@ -567,9 +576,13 @@ class AdaptiveSupport(IntervalSupport):
         ``torch.compile``, only the targets outside are evaluated: the same sum, without the
         work on the targets that add 0 (most of them once the interval covers the values).
         """
+        return self._loss_grad(target, self.centre, self.half_width)
+
+    def _loss_grad(self, target: Tensor, centre: Tensor, half: Tensor) -> Tensor:
+        """:meth:`support_loss_grad` on the interval ``[centre - half, centre + half]``."""
         m = self.num_bins
         n = target.numel()
-        t = ((target - self.centre) / self.half_width).reshape(-1)
+        t = ((target - centre) / half).reshape(-1)
         outer = 1.0 - 1.0 / m  # the outer centres, in half-widths
         outside = None
         if self.targets == "outside":
@@ -583,14 +596,14 @@ class AdaptiveSupport(IntervalSupport):
                 -1
             )
             z = z.clamp(-F._Z_MAX, F._Z_MAX)
-            # [sum_i M_i v_i, Z] and [sum_i v_i (g_i - g_{i-1}), g_m - g_0] as two matmuls
-            mass_v, total = (
-                F.gaussian_bin_mass(z) @ self._constant("_value_and_total", t.dtype)
-            ).unbind(-1)
-            value = mass_v / total
+            # sum_i M_i v_i and Z, then sum_i v_i dM_i/dt and dZ/dt: matrix-vector products
+            # (on these sizes cheaper than one matmul by a 2-column matrix and its unbind)
+            mass = F._bin_mass_of_clamped(z)
+            total = mass.sum(-1)
+            value = (mass @ self._constant("_half_centres", t.dtype)) / total
             g = torch.exp(-z * z)
-            d_mass_v, d_total = (g @ self._constant("_d_value_and_total", t.dtype)).unbind(-1)
-            d_value = (-2.0 * k / math.sqrt(math.pi)) * (d_mass_v - value * d_total) / total
+            d_mass_v = g @ self._constant("_d_value", t.dtype)
+            d_value = (d_mass_v - value * (g @ self._constant("_d_total", t.dtype))) / total
             d_value = d_value * (t.abs() < t_max)  # a target clipped 8 sigmas out: G' = 0
         else:
             value = t.clamp(-outer, outer)
@@ -615,18 +628,18 @@ class AdaptiveSupport(IntervalSupport):
                 # outer centres the gradient is exactly 0 and the interval stays where it is
                 outer = (1.0 - 1.0 / self.num_bins) * self.half_width
                 if not bool(((target - self.centre).abs() > outer).any()):
-                    self.num_updates.add_(accept.long())
+                    self.num_updates.add_(accept)
                     return
-            grad = self.support_loss_grad(target)
+            centre, half = self.centre, self.half_width
+            grad = self._loss_grad(target, centre, half)
             step = self.lr * grad.clamp(-self.max_grad, self.max_grad)
-            accept = accept & torch.isfinite(step)
+            accept = accept & (step == step)  # clamped: finite unless NaN
             # a step of log xi is a relative step of xi
-            half = self.half_width * torch.exp(-step)
-            centre = self.centre
+            half = half * torch.exp(-step)
             if self.track_centre:
                 centre = torch.lerp(centre, target.mean(), self.centre_momentum)
             self._set_centred(centre, half, accept)
-            self.num_updates.add_(accept.long())
+            self.num_updates.add_(accept)
 
     def extra_repr(self) -> str:
         return (
@@ -677,6 +690,7 @@ def _check_gamma(gamma: float) -> float:
 class _RewardSupport(IntervalSupport):
     """A heuristic support computed from the rewards seen so far and the discount."""
 
+    uses_rewards = True
     # the running statistics of the rewards a strategy keeps: scalar buffers, 0 at the start
     _reward_statistics: tuple[str, ...] = ()
 
@@ -1028,10 +1042,10 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
             self.shrinking.copy_(torch.where(accept, shrink, self.shrinking))
             self.since_shrink.copy_(torch.where(accept, since_shrink, self.since_shrink))
             self.calm_extreme.copy_(torch.where(accept, seen, self.calm_extreme))
-            self.num_grow_steps.add_((grow & accept).long())
-            self.num_shrink_steps.add_((shrink & accept).long())
+            self.num_grow_steps.add_(grow & accept)
+            self.num_shrink_steps.add_(shrink & accept)
             self.shrink_distance.add_(torch.where(accept, shrunk, torch.zeros_like(shrunk)))
-            self.num_updates.add_(accept.long())
+            self.num_updates.add_(accept)
 
     def extra_repr(self) -> str:
         return (
@@ -1220,7 +1234,7 @@ class DySELSupport(IntervalSupport):
             self.exp_avg.copy_(torch.where(accept, exp_avg, self.exp_avg))
             self.exp_avg_sq.copy_(torch.where(accept, exp_avg_sq, self.exp_avg_sq))
             self.mean_truncated_mass.copy_(torch.where(accept, trunc, self.mean_truncated_mass))
-            self.num_updates.add_(accept.long())
+            self.num_updates.add_(accept)
 
     def extra_repr(self) -> str:
         return (
