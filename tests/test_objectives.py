@@ -411,22 +411,21 @@ def test_double_dqn_uses_online_argmax_and_target_values():
 ENSEMBLE_CALL = {"sac": "_vmap_qnetworkN0", "td3": "_vmap_qvalue_network00"}
 
 
-@pytest.mark.parametrize("algo", sorted(ENSEMBLE_CALL))
-def test_ensemble_logits_are_decoded_outside_vmap_to_the_same_entries(algo):
-    """SAC and TD3 call their critic ensemble through a vmapped function; with a
-    CategoricalQValueCritic only the network runs under vmap and the stacked logits are decoded
-    after it. The entries must be those of TorchRL's own vmapped call of the whole critic."""
+def _ensemble_calls(loss, algo):
+    """Our loss's vmapped ensemble call and TorchRL's vmapped call of the whole critic, on the
+    same data, with whether each call's decoder got batched (per-member) logits."""
     from torchrl.objectives.utils import _vmap_func
 
-    loss = LOSSES[algo](FixedSupport(-3.0, 3.0, BINS))
     critic, params = loss.qvalue_network, loss.qvalue_network_params
     data = _data().select(*critic.in_keys)
     in_dims = (None, 0) if algo == "sac" else (0, 0)
     if algo == "td3":
         data = data.expand(loss.num_qvalue_nets, *data.batch_size)
+    torchrl_call = _vmap_func(
+        critic, in_dims, randomness=loss.vmap_randomness, pseudo_vmap=loss.deactivate_vmap
+    )
     decoder = critic.module[1].module
-    batched = []
-    original = type(decoder).forward
+    batched, original = [], type(decoder).forward
 
     def recording(self, logits):
         batched.append(torch._C._functorch.is_batchedtensor(logits))
@@ -435,16 +434,52 @@ def test_ensemble_logits_are_decoded_outside_vmap_to_the_same_entries(algo):
     type(decoder).forward = recording
     try:
         ours = getattr(loss, ENSEMBLE_CALL[algo])(data.clone(), params)
-        torchrl = _vmap_func(critic, in_dims, randomness=loss.vmap_randomness)(data.clone(), params)
+        ours_batched = list(batched)
+        torchrl = torchrl_call(data.clone(), params)
     finally:
         type(decoder).forward = original
-    assert batched == [False, True]  # ours decoded the plain stacked logits, TorchRL's per member
+    return ours, torchrl, ours_batched
+
+
+@pytest.mark.parametrize("variant", ["default", "randomness_reset", "deactivate_vmap"])
+@pytest.mark.parametrize("algo", sorted(ENSEMBLE_CALL))
+def test_ensemble_logits_are_decoded_outside_vmap_to_the_same_entries(algo, variant):
+    """SAC and TD3 call their critic ensemble through a vmapped function; with a
+    CategoricalQValueCritic only the network runs under vmap and the stacked logits are decoded
+    after it. The entries must be those of TorchRL's own vmapped call of the whole critic:
+    bitwise under vmap, to rounding with TorchRL's loop instead of vmap (``deactivate_vmap``,
+    where TorchRL decodes each member's logits on its own)."""
+    kwargs = {"deactivate_vmap": True} if variant == "deactivate_vmap" else {}
+    loss = LOSSES[algo](FixedSupport(-3.0, 3.0, BINS), **kwargs)
+    if variant == "randomness_reset":  # TorchRL rebuilds its vmapped calls (_make_vmap)
+        loss.set_vmap_randomness("different")
+    ours, torchrl, ours_batched = _ensemble_calls(loss, algo)
+    assert ours_batched == [False]  # one decoder call, on the plain stacked logits
+    tol = {} if variant == "deactivate_vmap" else {"rtol": 0, "atol": 0}
     for key in ("state_action_value_logits", "state_action_value"):
         assert ours[key].shape[0] == loss.num_qvalue_nets
+        torch.testing.assert_close(ours[key], torchrl[key], **tol)
+
+
+@pytest.mark.parametrize("change", ["inplace_false", "forward_hook", "partial_tolerant"])
+def test_a_critic_whose_call_is_not_its_two_halves_is_called_whole_under_vmap(change):
+    loss = _sac(FixedSupport(-3.0, 3.0, BINS))
+    critic = loss.qvalue_network
+    seen = []
+    if change == "inplace_false":
+        critic.inplace = False
+    elif change == "forward_hook":
+        critic.register_forward_hook(lambda module, args, out: seen.append(out))
+    else:
+        critic.partial_tolerant = True
+    ours, torchrl, ours_batched = _ensemble_calls(loss, "sac")
+    assert ours_batched == [True]  # TorchRL's call: the decoder ran per member, under vmap
+    assert len(seen) == (2 if change == "forward_hook" else 0)  # in our call and TorchRL's
+    for key in ("state_action_value_logits", "state_action_value"):
         torch.testing.assert_close(ours[key], torchrl[key], rtol=0, atol=0)
 
 
-def test_a_critic_of_another_shape_keeps_torchrls_vmapped_call():
+def test_a_critic_of_another_class_keeps_torchrls_vmapped_call():
     support = FixedSupport(-3.0, 3.0, BINS)
     net = mlp(OBS + ACT, BINS, 16)
     from tensordict.nn import TensorDictModule, TensorDictSequential

@@ -134,7 +134,7 @@ def _bin_mass_of_clamped(z: Tensor) -> Tensor:
     side = torch.copysign(torch.ones((), dtype=z.dtype, device=z.device), z).detach()
     signed_tail = side * torch.erfc(side * z)
     # diff(side) - diff(tail): the sides' jump (0 or 2) and the tails' difference, bitwise the
-    # same as slicing both by hand, in 3 calls instead of 7
+    # same as slicing both by hand (the same 7 ATen ops, 3 Python calls instead of 7)
     return torch.diff(side, dim=-1) - torch.diff(signed_tail, dim=-1)
 
 

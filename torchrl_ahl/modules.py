@@ -290,15 +290,24 @@ class CategoricalQValueCritic(TensorDictSequential):
 
     def forward_value(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The second half of :meth:`forward`: the logits in ``tensordict`` decoded into its
-        value entry. ``forward_value(forward_logits(td))`` is ``forward(td)``; the losses call
-        the halves apart so that an ensemble's logits, computed under ``vmap``, are decoded once
-        for all its members outside it."""
+        value entry. With this class's defaults ``forward_value(forward_logits(td))`` is
+        ``forward(td)`` (see :meth:`_splits_like_forward`); the losses call the halves apart so
+        that an ensemble's logits, computed under ``vmap``, are decoded once for all its members
+        outside it."""
         return self.module[1](tensordict)
 
     def _splits_like_forward(self) -> bool:
         # TensorDictSequential's forward is the two halves in order only when it writes into
-        # its input (inplace None, the default, or True) and returns every entry (the default)
-        return self.inplace in (None, True) and not self._select_before_return
+        # its input (inplace None, the default, or True), returns every entry, requires every
+        # input, is not overridden, and no hook would run on the whole critic's call
+        return (
+            len(self.module) == 2
+            and getattr(self, "inplace", None) in (None, True)
+            and not getattr(self, "_select_before_return", False)
+            and not self.partial_tolerant
+            and type(self).forward is CategoricalQValueCritic.forward
+            and not (self._forward_hooks or self._forward_pre_hooks)
+        )
 
 
 def find_support(module: nn.Module) -> Support | None:

@@ -205,7 +205,7 @@ class _CategoricalCriticMixin:
         the same entries, without the decoder's ops each paying vmap's per-op cost (SAC and
         TD3 call the ensemble 3 times per update). Any other critic: ``vmapped`` unchanged."""
         critic = self.qvalue_network
-        if not (isinstance(critic, CategoricalQValueCritic) and critic._splits_like_forward()):
+        if not isinstance(critic, CategoricalQValueCritic):
             return vmapped
         logits = _vmap_func(
             critic,
@@ -216,6 +216,8 @@ class _CategoricalCriticMixin:
         )
 
         def critic_call(tensordict: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
+            if not critic._splits_like_forward():  # checked per call: the critic may change
+                return vmapped(tensordict, params)
             return critic.forward_value(logits(tensordict, params))
 
         return critic_call

@@ -340,9 +340,10 @@ class Support(nn.Module):
     def _update(
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
-        """Strategy-specific update; ``target`` is finite and in the support's space, ``logits``
-        finite or ``None``, and every state change must be masked by the boolean scalar
-        ``accept``."""
+        """Strategy-specific update; ``target`` is finite and in the support's space, ``reward``
+        finite, or ``None`` unless the class sets ``uses_rewards``, ``logits`` finite, or ``None``
+        unless it sets ``uses_logits``, and every state change must be masked by the boolean
+        scalar ``accept``."""
 
     def extra_repr(self) -> str:
         parts = [
