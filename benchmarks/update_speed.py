@@ -18,7 +18,9 @@ the same encoding work, so the ratio to ``hl_gauss`` is the cost of adapting), `
 (AdaptiveSupport started at [-1, 1], whose interval grows during the whole benchmark because
 most targets stay outside it: the worst case), ``two_sided`` (TwoSidedAdaptiveSupport
 started at [-10, 10]) and ``dysel`` (DySELSupport started at [-10, 10]; its update uses the
-critic's logits).
+critic's logits). ``mse_bins`` is not a method but a floor: TorchRL's MSE loss on a critic with
+as many outputs as bins, regressed on their mean (the categorical last layer's cost, without
+any encoding, decoding or support).
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from torchrl_ahl import (
 )
 
 OBS, ACT = 17, 6
+SCALAR = ("mse", "mse_bins")  # TorchRL's own MSE loss
 
 
 def _continuous_batch(batch: int) -> TensorDict:
@@ -79,6 +82,22 @@ def _support(method: str, bins: int):
     return AdaptiveSupport(-1.0, 1.0, bins)  # ahl_pm1: started confined, growing all along
 
 
+class _MeanOfOutputs(torch.nn.Module):
+    """``net``'s outputs averaged into one value, or one per action (``mse_bins``: a
+    categorical critic's wide last layer, without its bins)."""
+
+    def __init__(self, net: torch.nn.Module, actions: int | None = None) -> None:
+        super().__init__()
+        self.net = net
+        self.actions = actions
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        out = self.net(*inputs)
+        if self.actions is None:
+            return out.mean(-1, keepdim=True)
+        return out.unflatten(-1, (self.actions, -1)).mean(-1)
+
+
 def _critic(method: str, bins: int, support):
     net = MLP(
         in_features=OBS + ACT,
@@ -86,7 +105,8 @@ def _critic(method: str, bins: int, support):
         num_cells=[256, 256],
         activation_class=torch.nn.ReLU,
     )
-    if method == "mse":
+    if method in ("mse", "mse_bins"):
+        net = _MeanOfOutputs(net) if method == "mse_bins" else net
         return TensorDictModule(
             net, in_keys=["observation", "action"], out_keys=["state_action_value"]
         )
@@ -108,9 +128,9 @@ def make_sac(method: str, bins: int):
         distribution_class=TanhNormal,
         spec=spec,
     )
-    support = None if method == "mse" else _support(method, bins)
+    support = None if method in SCALAR else _support(method, bins)
     critic = _critic(method, bins, support)
-    if method == "mse":
+    if method in SCALAR:
         loss = SACLoss(actor, critic, action_spec=spec, loss_function="l2")
     else:
         loss = AHLGaussianSACLoss(actor, critic, support=support, action_spec=spec)
@@ -142,9 +162,9 @@ def make_td3(method: str, bins: int):
         ),
         spec=spec,
     )
-    support = None if method == "mse" else _support(method, bins)
+    support = None if method in SCALAR else _support(method, bins)
     critic = _critic(method, bins, support)
-    if method == "mse":
+    if method in SCALAR:
         loss = TD3Loss(actor, critic, action_spec=spec, loss_function="l2")
     else:
         loss = AHLGaussianTD3Loss(actor, critic, support=support, action_spec=spec)
@@ -184,9 +204,12 @@ def nature_cnn(out_features: int) -> torch.nn.Module:
 def make_dqn(method: str, bins: int):
     actions = 6
     spec = OneHot(actions)
-    if method == "mse":
+    if method in SCALAR:
+        net = nature_cnn(actions)
+        if method == "mse_bins":
+            net = _MeanOfOutputs(nature_cnn(actions * bins), actions)
         loss = DQNLoss(
-            QValueActor(nature_cnn(actions), spec=spec, in_keys=["pixels"]),
+            QValueActor(net, spec=spec, in_keys=["pixels"]),
             action_space=spec,
             loss_function="l2",
             delay_value=True,
@@ -227,7 +250,7 @@ def make_dqn(method: str, bins: int):
 
 
 ALGOS = {"sac": make_sac, "td3": make_td3, "dqn": make_dqn}
-METHODS = ("mse", "hl_gauss", "ahl_gauss", "ahl_pm1", "two_sided", "dysel")
+METHODS = ("mse", "mse_bins", "hl_gauss", "ahl_gauss", "ahl_pm1", "two_sided", "dysel")
 
 
 def _quartiles(values: list[float]) -> tuple[float, float, float]:

@@ -23,9 +23,22 @@ def test_report_gives_the_median_and_quartiles_of_per_round_ratios():
                                     "1.000]"]
 
 
-@pytest.mark.parametrize("algo", ["sac", "td3"])
+@pytest.mark.parametrize("algo", ["sac", "td3", "dqn"])
 def test_every_method_updates(algo):
     methods = bench.METHODS
     times = bench.time_algo(algo, 11, repeats=2, steps=1, methods=methods)
     assert set(times) == set(methods)
     assert all(len(t) == 2 and min(t) > 0 for t in times.values())
+
+
+def test_mse_bins_regresses_the_mean_of_as_many_outputs_as_bins():
+    import torch
+
+    critic = bench._critic("mse_bins", 11, None)
+    obs, act = torch.randn(4, bench.OBS), torch.randn(4, bench.ACT)
+    inner = critic.module.net
+    assert inner[-1].out_features == 11
+    torch.testing.assert_close(critic.module(obs, act), inner(obs, act).mean(-1, keepdim=True))
+    per_action = bench._MeanOfOutputs(torch.nn.Identity(), actions=3)
+    x = torch.arange(12.0).reshape(2, 6)  # 3 actions x 2 outputs: means of consecutive pairs
+    torch.testing.assert_close(per_action(x), torch.tensor([[0.5, 2.5, 4.5], [6.5, 8.5, 10.5]]))
