@@ -24,6 +24,7 @@ from torchrl.envs.utils import step_mdp
 from torchrl.objectives import DistributionalDQNLoss, DQNLoss, SACLoss, TD3Loss
 from torchrl.objectives.utils import distance_loss
 
+from torchrl_ahl import functional as F
 from torchrl_ahl.objectives import (
     DIAGNOSTIC_KEYS,
     TARGET_KEYS,
@@ -39,7 +40,7 @@ def _target_range(target: Tensor, reduction: str) -> dict[str, Tensor]:
     target = target.detach()
     if reduction == "none":
         target = target.reshape(-1)
-    return summarise_diagnostics({}, {}, target, torch.isfinite(target), reduction)
+    return summarise_diagnostics({}, {}, target, F._finite(target), reduction)
 
 
 class MSEDQNLoss(DQNTargetMixin, DQNLoss):
@@ -245,5 +246,5 @@ class C51DQNLoss(DistributionalDQNLoss):
             "out_of_range_fraction": ((target < v_min) | (target > v_max)).to(p.dtype),
         }
         values = {"v_min": v_min, "v_max": v_max}
-        finite = torch.isfinite(target)
+        finite = F._finite(target)
         return summarise_diagnostics(values, per_target, target, finite, self.reduction)

@@ -329,9 +329,7 @@ class Support(nn.Module):
                 logits = None
             elif logits is not None:
                 logits = logits.detach()
-                if logits.numel() > 0:
-                    # amax propagates NaN: one comparison instead of one per logit
-                    finite = finite & torch.isfinite(logits.abs().amax())
+                finite = finite & F._all_finite(logits)
                 logits = torch.nan_to_num(logits, nan=0.0, posinf=0.0, neginf=0.0)
             target = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0)
             self.num_skipped_updates.add_(~finite)
@@ -619,6 +617,7 @@ class AdaptiveSupport(IntervalSupport):
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
         with torch.no_grad():
+            centre, half = self.centre, self.half_width
             if (
                 self.targets == "outside"
                 and not self.track_centre
@@ -627,11 +626,10 @@ class AdaptiveSupport(IntervalSupport):
             ):
                 # eager CPU shortcut (a host sync is free there): with no target beyond the
                 # outer centres the gradient is exactly 0 and the interval stays where it is
-                outer = (1.0 - 1.0 / self.num_bins) * self.half_width
-                if not bool(((target - self.centre).abs() > outer).any()):
+                outer = (1.0 - 1.0 / self.num_bins) * half
+                if not bool(((target - centre).abs() > outer).any()):
                     self.num_updates.add_(accept)
                     return
-            centre, half = self.centre, self.half_width
             grad = self._loss_grad(target, centre, half)
             step = self.lr * grad.clamp(-self.max_grad, self.max_grad)
             accept = accept & (step == step)  # clamped: finite unless NaN
@@ -1229,7 +1227,7 @@ class DySELSupport(IntervalSupport):
             step = (exp_avg / (1 - b1**t)) / ((exp_avg_sq / (1 - b2**t)).sqrt() + self.adam_eps)
             new_ends = F.symexp(F.symlog(ends) - self.lr * step[:2])
             multiplier = (self.multiplier - self.dual_lr * step[2]).clamp_min(0.0)
-            accept = accept & torch.isfinite(new_ends).all() & torch.isfinite(multiplier)
+            accept = accept & F._all_finite(new_ends) & F._all_finite(multiplier)
             self._set_interval(new_ends[0], new_ends[1], accept)
             self.multiplier.copy_(torch.where(accept, multiplier, self.multiplier))
             self.exp_avg.copy_(torch.where(accept, exp_avg, self.exp_avg))
