@@ -126,6 +126,28 @@ def test_diagnostics_match_the_support_on_the_targets(algo):
     torch.testing.assert_close(out["target_max"], target.max())
 
 
+@pytest.mark.parametrize("reduction", ["mean", "none"])
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_a_kept_output_keeps_the_interval_of_its_own_update(algo, reduction):
+    # an output stored aside (to log later, or stacked over updates) must not follow the
+    # support as it moves on: every diagnostic is a copy, not a view of the strategy's state
+    support = AdaptiveSupport(-1.0, 1.0, BINS, lr=0.5)  # targets of scale 30 widen it each step
+    loss = LOSSES[algo](support, reduction=reduction)
+    data = _data(discrete=algo == "dqn", reward_scale=30.0)
+    out = _call(loss, data)
+    kept = {key: out[key].clone() for key in DIAGNOSTIC_KEYS}
+    assert torch.equal(out["v_max"].reshape(-1)[0], support.upper)
+    for seed in range(1, 4):
+        _call(loss, data, seed=seed)
+    assert support.upper > kept["v_max"].reshape(-1)[0]  # the support did move on
+    for key in DIAGNOSTIC_KEYS:
+        assert torch.equal(out[key], kept[key]), key
+    for bound in (support.v_min, support.v_max):  # the properties are copies too
+        before = bound.clone()
+        _call(loss, data, seed=9)
+        assert torch.equal(bound, before)
+
+
 @pytest.mark.parametrize("algo", sorted(LOSSES))
 def test_set_keys_and_unknown_keys(algo):
     support = FixedSupport(-5.0, 5.0, BINS)

@@ -168,7 +168,8 @@ class _CategoricalCriticMixin:
         """
         target = target.detach()
         finite = F._finite(target)
-        safe_target = torch.where(finite, target, torch.zeros_like(target))
+        # 0 where not finite: where(finite, target, 0) in one op
+        safe_target = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0)
         probs = self.support.encode(safe_target)
         loss = -(probs * torch.log_softmax(logits, dim=-1)).sum(-1)
         loss = torch.where(finite, loss, torch.zeros_like(loss))

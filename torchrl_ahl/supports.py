@@ -187,13 +187,15 @@ class Support(nn.Module):
 
     @property
     def v_min(self) -> Tensor:
-        """Lower end of the support (in symlog space when ``symlog``)."""
-        return self._bounds()[0].detach()
+        """Lower end of the support (in symlog space when ``symlog``): a copy, which keeps its
+        value when the support moves on."""
+        return self._bounds()[0].detach().clone()
 
     @property
     def v_max(self) -> Tensor:
-        """Upper end of the support (in symlog space when ``symlog``)."""
-        return self._bounds()[1].detach()
+        """Upper end of the support (in symlog space when ``symlog``): a copy, which keeps its
+        value when the support moves on."""
+        return self._bounds()[1].detach().clone()
 
     @property
     def edges(self) -> Tensor:
@@ -283,18 +285,21 @@ class Support(nn.Module):
     def diagnostics(self, target: Tensor, probs: Tensor | None = None) -> dict[str, Tensor]:
         """Detached per-target diagnostics: ``v_min``, ``v_max`` (scalars), and the absolute
         ``projection_error``, the ``truncated_mass`` and the ``out_of_range`` indicator of each
-        target. ``probs``, if given, must be ``encode(target)`` (it saves encoding twice)."""
-        with torch.no_grad():
-            target = target.detach()
-            lower, upper = (b.detach() for b in self._bounds())
+        target. ``probs``, if given, must be ``encode(target)`` (it saves encoding twice).
+
+        Every entry is a new tensor: ``v_min`` and ``v_max`` are copies of the interval, not
+        views of the strategy's state, so a loss output kept aside still holds the interval of
+        its own update after the support has moved on."""
+        with torch.no_grad():  # nothing computed here requires grad: no detach needed
+            lower, upper = self._bounds()
             if probs is None:
                 error = self._projection_error(target, lower, upper)
             else:
-                error = self._represented(probs.detach(), lower, upper) - target
+                error = self._represented(probs, lower, upper) - target
             y = self._to_space(target)
             return {
-                "v_min": lower,
-                "v_max": upper,
+                "v_min": lower.clone(),
+                "v_max": upper.clone(),
                 "projection_error": error.abs(),
                 "truncated_mass": self._truncated_mass(y, lower, upper),
                 "out_of_range": ((y < lower) | (y > upper)).to(target.dtype),
