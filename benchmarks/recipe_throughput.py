@@ -152,15 +152,25 @@ def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--algos", default="dqn,sac,td3")
     parser.add_argument("--losses", default=",".join(LOSS_CHOICES))
-    parser.add_argument("--modes", default=None, help="default: eager,compiled (+cudagraphs "
-                        "on CUDA)")
+    parser.add_argument(
+        "--modes", default=None, help="default: eager,compiled (+cudagraphs on CUDA)"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--rounds", type=int, default=7)
-    parser.add_argument("--frames", type=int, default=200, help="frames per round and "
-                        "combination (rounded up to whole collected batches)")
+    parser.add_argument(
+        "--frames",
+        type=int,
+        default=200,
+        help="frames per round and combination (rounded up to whole collected batches)",
+    )
     parser.add_argument("--warmup", type=int, default=3, help="batches before timing")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="Hydra overrides for every recipe, e.g. network.num_bins=101")
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="Hydra overrides for every recipe, e.g. network.num_bins=101",
+    )
     args = parser.parse_args(argv)
     algos = args.algos.split(",")
     losses = args.losses.split(",")
@@ -169,13 +179,16 @@ def main(argv: list[str] | None = None) -> str:
     for name, values, valid in (("--algos", algos, BUILDERS), ("--modes", modes, MODES)):
         bad = [v for v in values if v not in valid]
         if bad:
-            raise ValueError(f"{name}={','.join(bad)} is unknown; valid choices: "
-                             f"{', '.join(valid)}")
+            raise ValueError(
+                f"{name}={','.join(bad)} is unknown; valid choices: {', '.join(valid)}"
+            )
     for algo in algos:
         bad = [loss for loss in losses if loss not in LOSSES[algo]]
         if bad:
-            raise ValueError(f"--losses={','.join(bad)} is not available in the {algo} recipe; "
-                             f"valid choices: {', '.join(LOSSES[algo])}")
+            raise ValueError(
+                f"--losses={','.join(bad)} is not available in the {algo} recipe; "
+                f"valid choices: {', '.join(LOSSES[algo])}"
+            )
     if "cudagraphs" in modes and not cuda:
         raise ValueError("--modes=cudagraphs needs --device=cuda")
     torch.set_flush_denormal(True)  # as the recipes train; off at the end (process-wide flag)
@@ -191,11 +204,14 @@ def main(argv: list[str] | None = None) -> str:
                         while len(p.buffer) < p.batch_size:  # fill, then warm up
                             p.run(1)
                         p.run(args.warmup)
-                        print(f"built and warmed up {algo} {loss} {mode} "
-                              f"({time.perf_counter() - start:.0f} s)", flush=True)
+                        print(
+                            f"built and warmed up {algo} {loss} {mode} "
+                            f"({time.perf_counter() - start:.0f} s)",
+                            flush=True,
+                        )
                         pipelines.append(p)
             for r in range(args.rounds):
-                order = pipelines[r % len(pipelines):] + pipelines[: r % len(pipelines)]
+                order = pipelines[r % len(pipelines) :] + pipelines[: r % len(pipelines)]
                 for p in order:
                     p.rates.append(p.run(-(-args.frames // p.frames_per_batch)))
                 print(f"round {r + 1}/{args.rounds} done", flush=True)
@@ -204,8 +220,10 @@ def main(argv: list[str] | None = None) -> str:
     finally:
         torch.set_flush_denormal(False)
     device = torch.cuda.get_device_name() if cuda else f"CPU ({torch.get_num_threads()} threads)"
-    header = (f"{args.rounds} interleaved rounds of {args.frames} frames each, "
-              f"{device}, torch {torch.__version__}")
+    header = (
+        f"{args.rounds} interleaved rounds of {args.frames} frames each, "
+        f"{device}, torch {torch.__version__}"
+    )
     out = header + "\n\n" + table(pipelines)
     print(out, flush=True)
     return out
