@@ -131,7 +131,9 @@ def _bin_mass_of_clamped(z: Tensor) -> Tensor:
     # 2 minus both tails. No ``torch.where`` or comparisons (on the CPU 5 to 25 times an
     # arithmetic op on tensors this size), and as few ops as the formula allows: on small
     # batches each op's fixed cost, not its arithmetic, is what an update pays.
-    side = torch.copysign(torch.ones((), dtype=z.dtype, device=z.device), z).detach()
+    side = torch.copysign(torch.ones((), dtype=z.dtype, device=z.device), z)
+    if side.requires_grad:  # only where z carries a graph (support_loss's autograd)
+        side = side.detach()
     signed_tail = side * torch.erfc(side * z)
     # diff(side) - diff(tail): the sides' jump (0 or 2) and the tails' difference, bitwise the
     # same as slicing both by hand (the same 7 ATen ops, 3 Python calls instead of 7)

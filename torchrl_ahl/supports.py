@@ -596,9 +596,9 @@ class AdaptiveSupport(IntervalSupport):
         if self.encoding == "hl_gauss":
             k = m / (2.0 * math.sqrt(2.0) * self.sigma_ratio)
             t_max = 1.0 + 2.0 * F._FAR_SIGMAS * self.sigma_ratio / m
-            z = self._constant("_scaled_edges", t.dtype) - (k * t.clamp(-t_max, t_max)).unsqueeze(
-                -1
-            )
+            clipped = t.clamp(-t_max, t_max)
+            # z_j = k (u_j - t): one sub with alpha, not a mul and a sub
+            z = torch.sub(self._constant("_scaled_edges", t.dtype), clipped.unsqueeze(-1), alpha=k)
             z = z.clamp(-F._Z_MAX, F._Z_MAX)
             # sum_i M_i v_i and Z, then sum_i v_i dM_i/dt and dZ/dt: matrix-vector products
             # (on these sizes cheaper than one matmul by a 2-column matrix and its unbind)
@@ -608,12 +608,12 @@ class AdaptiveSupport(IntervalSupport):
             g = torch.exp(-z * z)
             d_mass_v = g @ self._constant("_d_value", t.dtype)
             d_value = (d_mass_v - value * (g @ self._constant("_d_total", t.dtype))) / total
-            d_value = d_value * (t.abs() < t_max)  # a target clipped 8 sigmas out: G' = 0
+            d_value = d_value * (clipped == t)  # a target clipped 8 sigmas out: G' = 0
         else:
             value = t.clamp(-outer, outer)
             d_value = (t.abs() < outer).to(t.dtype)
         # eps / w = (G - t) m / 2 and (d eps / d log xi) / w = (G - t G') m / 2
-        per_target = (value - t) * (value - t * d_value)
+        per_target = (value - t) * torch.addcmul(value, t, d_value, value=-1.0)
         if outside is not None:
             per_target = torch.where(outside, per_target, torch.zeros_like(per_target))
         return (0.5 * m * m / max(n, 1)) * per_target.sum()
@@ -636,10 +636,10 @@ class AdaptiveSupport(IntervalSupport):
                     self.num_updates.add_(accept)
                     return
             grad = self._loss_grad(target, centre, half)
-            step = self.lr * grad.clamp(-self.max_grad, self.max_grad)
+            # -lr times the clamped gradient: the step of log xi, a relative step of xi
+            step = grad.clamp(-self.max_grad, self.max_grad) * -self.lr
             accept = accept & (step == step)  # clamped: finite unless NaN
-            # a step of log xi is a relative step of xi
-            half = half * torch.exp(-step)
+            half = half * torch.exp(step)
             if self.track_centre:
                 centre = torch.lerp(centre, target.mean(), self.centre_momentum)
             self._set_centred(centre, half, accept)
