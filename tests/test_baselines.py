@@ -114,7 +114,7 @@ def test_mse_sac_is_sacloss_plus_the_range_of_its_own_targets(monkeypatch):
     torch.testing.assert_close(out["target_max"], seen[0].max())
 
 
-def test_mse_td3_reports_the_range_of_tds_target_value():
+def _mse_td3():
     torch.manual_seed(0)
     spec = Bounded(-1.0, 1.0, (ACT,))
     actor = Actor(MLP(in_features=OBS, out_features=ACT, num_cells=[16]), spec=spec)
@@ -123,7 +123,11 @@ def test_mse_td3_reports_the_range_of_tds_target_value():
         in_keys=["observation", "action"],
         out_keys=["state_action_value"],
     )
-    loss = MSETD3Loss(actor, critic, action_spec=spec)
+    return MSETD3Loss(actor, critic, action_spec=spec)
+
+
+def test_mse_td3_reports_the_range_of_tds_target_value():
+    loss = _mse_td3()
     assert isinstance(loss, TD3Loss)
     out = loss(_data(discrete=False))
     torch.testing.assert_close(out["target_min"], out["target_value"].min())
@@ -281,3 +285,52 @@ def test_categorical_actor_takes_one_action_when_decoded_values_tie():
     torch.nn.init.zeros_(net[-1].bias)
     out = CategoricalQValueActor(net, support, OneHot(N_ACTIONS))(_data(discrete=True))
     assert out["action"].tolist() == [[1, 0, 0, 0]] * B
+
+
+# -- the loss mask --------------------------------------------------------------------------------
+
+
+BASELINES = {
+    "mse_dqn": (lambda: MSEDQNLoss(_dqn_actor(), action_space="one_hot"), True),
+    "mse_sac": (lambda: MSESACLoss(*_sac_parts()[:2], action_spec=_sac_parts()[2]), False),
+    "mse_td3": (_mse_td3, False),
+    "c51": (lambda: C51DQNLoss(_c51_actor(), gamma=GAMMA), True),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_baselines_report_the_target_range_of_the_positions_the_loss_mask_keeps(name):
+    # as for the categorical losses: what a masked position holds changes neither the loss
+    # nor any diagnostic, and the range is that of the valid positions' targets
+    make, discrete = BASELINES[name]
+    valid = torch.arange(B) % 3 != 0
+    data = _data(discrete)
+    outs = []
+    # TorchRL's DistributionalDQNLoss refuses non-finite atoms, masked or not
+    for garbage in (None, 1e4) if name == "c51" else (None, 1e4, float("nan")):
+        masked = data.clone()
+        if garbage is not None:
+            reward = masked["next", "reward"]
+            masked["next", "reward"] = torch.where(valid.unsqueeze(-1), reward, garbage)
+        masked["collector", "mask"] = valid.unsqueeze(-1)
+        torch.manual_seed(1)
+        outs.append(make()(masked))
+    # the scalar entries (TorchRL's per-sample metadata, e.g. TD3's target_value, is the batch's)
+    keys = [k for k in outs[0].keys() if outs[0][k].ndim == 0]
+    assert {"target_min", "target_max"} <= set(keys)
+    for out in outs[1:]:
+        for key in keys:
+            assert torch.equal(out[key], outs[0][key]), key
+    torch.manual_seed(1)
+    reduced = make()
+    reduced.reduction = "none"
+    per_position = reduced(data.clone().set(("collector", "mask"), valid.unsqueeze(-1)))
+    assert outs[0]["target_max"] == per_position["target_max"][valid].max()
+
+
+def test_mse_dqn_reduction_none_keeps_the_batch_shape():
+    # a 2-D batch: every per-sample entry has the loss's shape, as AHLGaussianDQNLoss's do
+    loss = MSEDQNLoss(_dqn_actor(), action_space="one_hot", reduction="none")
+    data = _data(discrete=True).reshape(4, 4)
+    out = loss(data)
+    assert out["loss"].shape == out["target_min"].shape == out["target_max"].shape == (4, 4)

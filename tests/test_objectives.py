@@ -518,3 +518,73 @@ def test_a_critic_of_another_class_keeps_torchrls_vmapped_call():
     assert loss._decoded_after_vmap(loss._vmap_qnetworkN0, (None, 0)) is loss._vmap_qnetworkN0
     out = _call(loss, _data())
     assert torch.isfinite(out["loss_qvalue"])
+
+
+@pytest.mark.parametrize("kind", ["critic", "dqn_actor"])
+def test_moving_a_critic_moves_its_support(kind):
+    # the support is held by reference, not registered, yet .to() / .double() of the critic
+    # alone (as TorchRL's examples move their networks before building the loss) must carry it
+    # along as it would a buffer; "meta" stands in for a GPU (the same device-mismatch path)
+    support = FixedSupport(-5.0, 5.0, BINS)
+    if kind == "critic":
+        net = _critic(support)
+        data = _data()
+    else:
+        net, _ = dqn_actor(support, OBS, N_ACTIONS)
+        data = _data(discrete=True)
+    expected = net(data.clone())
+    value_key = "state_action_value" if kind == "critic" else "action_value"
+    net.double()
+    assert support.lower.dtype == support.centres.dtype == torch.float64
+    doubled = net(data.clone().apply(lambda x: x.double() if x.is_floating_point() else x))
+    assert doubled[value_key].dtype == torch.float64
+    torch.testing.assert_close(doubled[value_key].float(), expected[value_key])
+    net.to("meta")
+    assert support.lower.device.type == "meta" and support.centres.device.type == "meta"
+    out = net(data.clone().to("meta").apply(lambda x: x.double() if x.is_floating_point() else x))
+    assert out[value_key].device.type == "meta"
+
+
+def _masked(data, key, valid, garbage):
+    # the same batch with a validity mask under ``key``; where it is False the rewards are
+    # replaced by ``garbage`` (a mask hides positions whose content must not matter)
+    data = data.clone()
+    reward = data["next", "reward"]
+    data["next", "reward"] = torch.where(valid.unsqueeze(-1), reward, garbage)
+    data.set(key, valid.unsqueeze(-1) if key == ("collector", "mask") else valid)
+    return data
+
+
+@pytest.mark.parametrize("key", [("collector", "mask"), "shifted_valid"])
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_the_loss_mask_hides_positions_from_the_support_and_the_diagnostics(algo, key):
+    # TorchRL's _reduce_loss drops the positions its loss mask marks invalid; the support
+    # update and the diagnostics must ignore them as well: whatever they hold (here rewards
+    # of 1e4, or NaN), the support's state and every diagnostic are those of the valid rows
+    from torchrl_ahl import TwoSidedAdaptiveSupport
+
+    valid = torch.arange(B) % 3 != 0
+    data = _data(discrete=algo == "dqn", reward_scale=2.0)
+    outs, states = [], []
+    for garbage in (0.0, 1e4, float("nan")):
+        support = TwoSidedAdaptiveSupport(-1.0, 1.0, BINS)
+        loss = LOSSES[algo](support)
+        outs.append(_call(loss, _masked(data, key, valid, garbage)))
+        states.append(support.state_dict())
+    for out, state in zip(outs[1:], states[1:], strict=True):
+        for name, value in states[0].items():
+            assert torch.equal(state[name], value), name
+        assert state["num_skipped_updates"] == 0
+        for name in (*DIAGNOSTIC_KEYS, "target_min", "target_max"):
+            assert torch.equal(out[name], outs[0][name]), name
+    # the support saw exactly the valid rows' targets, and the diagnostics are theirs
+    full = RecordingSupport(-1.0, 1.0, BINS)
+    _call(LOSSES[algo](full), data)
+    seen = RecordingSupport(-1.0, 1.0, BINS)
+    out = _call(LOSSES[algo](seen), _masked(data, key, valid, float("nan")))
+    torch.testing.assert_close(seen.seen[0], full.seen[0][valid])
+    diag = seen.diagnostics(seen.seen[0])
+    torch.testing.assert_close(out["projection_error"], diag["projection_error"].mean())
+    torch.testing.assert_close(out["out_of_range_fraction"], diag["out_of_range"].mean())
+    torch.testing.assert_close(out["target_max"], full.seen[0][valid].max())
+    assert out["nonfinite_target_fraction"] == 0

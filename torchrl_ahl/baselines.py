@@ -21,7 +21,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
 from torch import Tensor, nn
 from torchrl.envs.utils import step_mdp
-from torchrl.objectives import DistributionalDQNLoss, DQNLoss, SACLoss, TD3Loss
+from torchrl.objectives import DistributionalDQNLoss, DQNLoss, LossModule, SACLoss, TD3Loss
 from torchrl.objectives.utils import distance_loss
 
 from torchrl_ahl import functional as F
@@ -30,17 +30,20 @@ from torchrl_ahl.objectives import (
     TARGET_KEYS,
     DQNTargetMixin,
     check_batch,
+    loss_mask,
     summarise_diagnostics,
 )
 
 __all__ = ["MSEDQNLoss", "MSESACLoss", "MSETD3Loss", "C51DQNLoss"]
 
 
-def _target_range(target: Tensor, reduction: str) -> dict[str, Tensor]:
+def _target_range(
+    loss: LossModule, tensordict: TensorDictBase, target: Tensor
+) -> dict[str, Tensor]:
+    """``target_min`` / ``target_max`` over the finite targets that ``loss``'s mask keeps."""
     target = target.detach()
-    if reduction == "none":
-        target = target.reshape(-1)
-    return summarise_diagnostics({}, {}, target, F._finite(target), reduction)
+    valid = loss_mask(loss, tensordict, target)
+    return summarise_diagnostics({}, {}, target, F._finite(target), loss.reduction, valid=valid)
 
 
 class MSEDQNLoss(DQNTargetMixin, DQNLoss):
@@ -88,7 +91,7 @@ class MSEDQNLoss(DQNTargetMixin, DQNLoss):
         loss = self._reduce_loss(
             loss, tensordict=tensordict, weights=self._maybe_get_priority_weight(tensordict)
         )
-        td_out = TensorDict(loss=loss, **_target_range(target_value, self.reduction))
+        td_out = TensorDict(loss=loss, **_target_range(self, tensordict, target_value))
         self._clear_weakrefs(
             tensordict, td_out, "value_network_params", "target_value_network_params"
         )
@@ -129,7 +132,7 @@ class MSESACLoss(SACLoss):
         td_out = super().forward(tensordict)
         target = self.__dict__["_pending_target"]
         self.__dict__["_pending_target"] = None
-        td_out.update(_target_range(target, self.reduction))
+        td_out.update(_target_range(self, tensordict, target))
         return td_out
 
 
@@ -149,7 +152,7 @@ class MSETD3Loss(TD3Loss):
         """``TD3Loss.forward`` plus the target range."""
         check_batch(self, tensordict)
         td_out = super().forward(tensordict)
-        td_out.update(_target_range(td_out["target_value"], self.reduction))
+        td_out.update(_target_range(self, tensordict, td_out["target_value"]))
         return td_out
 
 
@@ -247,4 +250,6 @@ class C51DQNLoss(DistributionalDQNLoss):
         }
         values = {"v_min": v_min, "v_max": v_max}
         finite = F._finite(target)
-        return summarise_diagnostics(values, per_target, target, finite, self.reduction)
+        valid = loss_mask(self, tensordict, target.reshape(tensordict.shape))
+        valid = None if valid is None else valid.reshape(target.shape)
+        return summarise_diagnostics(values, per_target, target, finite, self.reduction, valid)

@@ -111,6 +111,15 @@ class SupportDecoder(nn.Module):
     def extra_repr(self) -> str:
         return f"num_bins={self.support.num_bins}, keepdim={self.keepdim}"
 
+    def _apply(self, fn, recurse: bool = True):
+        # .to(device), .double(), .cuda(), ... of a critic move its support too, as they would
+        # a registered buffer: a critic moved alone (as TorchRL's examples move their networks,
+        # before the loss) must not decode on a support left on another device. Idempotent when
+        # the loss that holds the same support is moved as well.
+        super()._apply(fn, recurse)
+        self.support._apply(fn, recurse)
+        return self
+
     def _save_to_state_dict(self, destination, prefix, keep_vars) -> None:
         super()._save_to_state_dict(destination, prefix, keep_vars)
         for name, value in self.support.state_dict(keep_vars=keep_vars).items():

@@ -29,6 +29,8 @@ A non-finite target (a NaN or inf reward in one transition) is masked out of the
 that sample's cross-entropy is replaced by 0 on the device (``torch.where``, no host sync), its
 ``td_error`` priority is 0, and the batch's support update is skipped (see
 :meth:`~torchrl_ahl.Support.update`); ``nonfinite_target_fraction`` counts such samples.
+Positions TorchRL's loss mask drops (:func:`loss_mask`) are left out of the support update and
+the diagnostics as they are out of the loss.
 
 Every forward also returns detached diagnostics (:data:`DIAGNOSTIC_KEYS`, :data:`TARGET_KEYS`):
 ``v_min``, ``v_max``, the mean absolute ``projection_error`` and mean ``truncated_mass`` of the
@@ -51,7 +53,7 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.envs.utils import step_mdp
-from torchrl.objectives import DQNLoss, SACLoss, TD3Loss
+from torchrl.objectives import DQNLoss, LossModule, SACLoss, TD3Loss
 from torchrl.objectives.utils import _select_action_value, _vmap_func
 
 from torchrl_ahl import functional as F
@@ -93,27 +95,46 @@ def check_batch(loss: nn.Module, tensordict: TensorDictBase) -> None:
         )
 
 
+def loss_mask(loss: LossModule, tensordict: TensorDictBase, like: Tensor) -> Tensor | None:
+    """The validity mask TorchRL's ``_reduce_loss`` applies to ``loss``'s batch, shaped like
+    ``like`` (the batch's targets), or ``None``: the entries of ``loss.loss_mask_key`` (by
+    default ``("collector", "mask")`` and ``"shifted_valid"``, ANDed), found as
+    ``LossModule._reduce_loss`` finds them (torchrl 0.15.0, torchrl/objectives/common.py). The
+    support update and the diagnostics leave out the positions it masks, as the loss does."""
+    mask = None
+    for key in loss._loss_mask_keys():
+        found = tensordict.get(key, default=None)
+        if found is not None:
+            found = loss._expand_loss_mask(found, like)
+            mask = found if mask is None else mask & found
+    return mask
+
+
 def summarise_diagnostics(
     values: dict[str, Tensor],
     per_target: dict[str, Tensor],
     target: Tensor,
     finite: Tensor,
     reduction: str,
+    valid: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """The loss output's diagnostics from the batch-level ``values`` (e.g. ``v_min``) and the
-    ``per_target`` ones (e.g. ``projection_error``), over the ``finite`` targets only.
+    ``per_target`` ones (e.g. ``projection_error``), over the ``finite`` targets only, and
+    among them only the ``valid`` ones when a validity mask is given (the loss mask TorchRL's
+    ``_reduce_loss`` applies; see :func:`loss_mask`).
 
     With ``reduction="none"``: one entry per sample (batch-level values broadcast, non-finite
-    targets' entries 0). Otherwise: scalars, per-target values averaged over the finite targets.
-    Adds ``target_min`` / ``target_max`` (``+inf`` / ``-inf`` when no target is finite) and
-    ``nonfinite_target_fraction``. No host sync.
+    or masked targets' entries 0). Otherwise: scalars, per-target values averaged over the
+    finite valid targets. Adds ``target_min`` / ``target_max`` (``+inf`` / ``-inf`` when no
+    target counts) and ``nonfinite_target_fraction`` (of the valid targets). No host sync.
     """
     target = target.detach()
-    nonfinite = (~finite).to(target.dtype)
+    counted = finite if valid is None else finite & valid
+    nonfinite = (~finite if valid is None else valid & ~finite).to(target.dtype)
     values = {
         **values,
-        "target_min": torch.where(finite, target, float("inf")).min(),
-        "target_max": torch.where(finite, target, -float("inf")).max(),
+        "target_min": torch.where(counted, target, float("inf")).min(),
+        "target_max": torch.where(counted, target, -float("inf")).max(),
     }
     if not per_target:  # MSE's losses: the target range only
         if reduction == "none":
@@ -121,16 +142,19 @@ def summarise_diagnostics(
         return values
     # one (k, batch) tensor for the k per-target diagnostics: one select and one sum, not k
     names = list(per_target)
-    stacked = torch.where(finite, torch.stack([per_target[k] for k in names]), 0.0)
+    stacked = torch.where(counted, torch.stack([per_target[k] for k in names]), 0.0)
     if reduction == "none":
         out = {k: v.expand(target.shape) for k, v in values.items()}
         out.update(zip(names, stacked.unbind(0), strict=True))
         out["nonfinite_target_fraction"] = nonfinite
         return out
-    count = finite.sum().clamp_min(1).to(target.dtype)
+    count = counted.sum().clamp_min(1).to(target.dtype)
     out = dict(values)
     out.update(zip(names, (stacked.sum(-1) / count).unbind(0), strict=True))
-    out["nonfinite_target_fraction"] = nonfinite.mean()
+    if valid is None:
+        out["nonfinite_target_fraction"] = nonfinite.mean()
+    else:
+        out["nonfinite_target_fraction"] = nonfinite.sum() / valid.sum().clamp_min(1)
     return out
 
 
@@ -158,7 +182,9 @@ class _CategoricalCriticMixin:
             )
         self.support = support
 
-    def _cross_entropy(self, logits: Tensor, target: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def _cross_entropy(
+        self, logits: Tensor, target: Tensor, valid: Tensor | None = None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
         """Per-sample ``-sum_i p_i(target) log softmax(logits)_i`` and the diagnostics.
 
         ``logits`` is ``(..., batch, num_bins)`` (a leading ensemble dimension broadcasts),
@@ -180,7 +206,9 @@ class _CategoricalCriticMixin:
             "out_of_range_fraction": diag["out_of_range"],
         }
         values = {"v_min": diag["v_min"], "v_max": diag["v_max"]}
-        return loss, summarise_diagnostics(values, per_target, target, finite, self.reduction)
+        return loss, summarise_diagnostics(
+            values, per_target, target, finite, self.reduction, valid=valid
+        )
 
     def _ensemble_critic_loss(
         self, tensordict: TensorDictBase, logits: Tensor, target: Tensor, weights: Tensor | None
@@ -189,10 +217,11 @@ class _CategoricalCriticMixin:
         critic's logits, for the strategies that use them: DySEL), then the cross-entropy of the
         ``(num_critics, batch, num_bins)`` ``logits``, summed over the critics and reduced with
         the priority ``weights``. Returns the loss and the diagnostics."""
+        valid = loss_mask(self, tensordict, target)
         self.support.update(
-            target, tensordict.get(("next", self.tensor_keys.reward)), logits=logits[0]
+            target, tensordict.get(("next", self.tensor_keys.reward)), logits=logits[0], mask=valid
         )
-        loss, diagnostics = self._cross_entropy(logits, target)
+        loss, diagnostics = self._cross_entropy(logits, target, valid)
         loss = self._reduce_loss(loss.sum(0), tensordict=tensordict, weights=weights)
         return loss, diagnostics
 
@@ -398,11 +427,15 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
             self.action_space, action, td_copy.get(self.tensor_keys.action_value_logits)
         )
         target_value = self.td_target(td_copy)
+        valid = loss_mask(self, tensordict, target_value)
         self.support.update(
-            target_value, tensordict.get(("next", self.tensor_keys.reward)), logits=logits
+            target_value,
+            tensordict.get(("next", self.tensor_keys.reward)),
+            logits=logits,
+            mask=valid,
         )
         self._set_priority(tensordict, pred_val_index, target_value)
-        loss, diagnostics = self._cross_entropy(logits, target_value)
+        loss, diagnostics = self._cross_entropy(logits, target_value, valid)
         loss = self._reduce_loss(
             loss, tensordict=tensordict, weights=self._maybe_get_priority_weight(tensordict)
         )

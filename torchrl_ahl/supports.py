@@ -307,7 +307,12 @@ class Support(nn.Module):
 
     # -- adaptation ------------------------------------------------------------------------------
     def update(
-        self, target: Tensor, reward: Tensor | None = None, *, logits: Tensor | None = None
+        self,
+        target: Tensor,
+        reward: Tensor | None = None,
+        *,
+        logits: Tensor | None = None,
+        mask: Tensor | None = None,
     ) -> None:
         """Adapt the interval to a batch of Bellman targets (and the rewards behind them).
 
@@ -318,9 +323,22 @@ class Support(nn.Module):
         (``uses_rewards``); the others ignore them. A batch containing a non-finite value (among
         the rewards and the logits only where they are used) is skipped and counted in
         ``num_skipped_updates``. No-op in eval mode.
+
+        ``mask``, a boolean tensor of ``target``'s shape, keeps only the samples where it is
+        ``True`` (the losses pass the validity mask TorchRL's ``_reduce_loss`` applies: padding
+        and invalid positions neither train the critic nor move its support); a batch with no
+        valid sample changes nothing. Selecting the valid samples syncs with the host, and
+        under ``torch.compile`` breaks the graph: only batches that carry a mask pay it.
         """
         if not self.training:
             return
+        if mask is not None:
+            mask = mask.reshape(target.shape)
+            target = target[mask]
+            reward = None if reward is None or not self.uses_rewards else reward[mask]
+            logits = None if logits is None or not self.uses_logits else logits[mask]
+            if target.numel() == 0:
+                return
         with torch.no_grad():
             target = target.detach()
             finite = F._all_finite(target)
