@@ -1,6 +1,8 @@
-"""Checkpoints that let a run continue exactly where it stopped: networks, optimizers,
-supports, counters, RNG states and the replay buffer, written atomically; SIGTERM (what SLURM
-sends before a time limit) becomes a checkpoint and a clean exit."""
+"""Checkpoints a run continues from: networks, optimizers, supports, counters (frames,
+updates, the target updater's schedule), RNG states and the replay buffer, written atomically
+(the collector starts new episodes on resume: an episode in progress is dropped); SIGTERM and
+submitit's preemption signal (what SLURM sends before a time limit) become a checkpoint, then
+a clean exit or submitit's requeue."""
 
 from __future__ import annotations
 
@@ -86,16 +88,46 @@ def set_rng_state(state: dict) -> None:
 
 
 class GracefulExit:
-    """Turns SIGTERM (what SLURM and ``kill`` send) into a flag the loop checks, so the run
-    writes a checkpoint and exits cleanly. SIGKILL cannot be caught: the run then resumes from
-    the previous checkpoint."""
+    """Turns SIGTERM (what ``kill`` and SLURM send) and submitit's preemption signal (SIGUSR2
+    unless ``SUBMITIT_PREEMPT_SIGNAL`` names another; SLURM sends it shortly before the time
+    limit, and submitit's handler requeues the job and exits at once) into a flag the loop
+    checks, so that the run writes a checkpoint first. :meth:`finish`, called after it, puts
+    the previous handlers back and hands the caught signal to the one that was there before
+    (submitit's: the job is requeued and resumes from that checkpoint); with the default
+    handler the run just returns. SIGKILL cannot be caught: the run then resumes from the
+    previous checkpoint."""
 
     def __init__(self) -> None:
         self.requested = False
-        try:
-            signal.signal(signal.SIGTERM, self._handle)
-        except ValueError:  # not the main thread
-            pass
+        self.signum: int | None = None
+        self._previous: dict[int, object] = {}
+        for sig in self.signals():
+            try:
+                self._previous[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread
+                pass
+
+    @staticmethod
+    def signals() -> list[int]:
+        """SIGTERM and submitit's preemption signal."""
+        name = os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2").upper()
+        preempt = getattr(signal, name if name.startswith("SIG") else f"SIG{name}", None)
+        return [signal.SIGTERM, *([preempt] if preempt not in (None, signal.SIGTERM) else [])]
+
+    @property
+    def name(self) -> str:
+        """The caught signal's name (``"SIGTERM"``, ``"SIGUSR2"``), or ``""``."""
+        return signal.Signals(self.signum).name if self.signum is not None else ""
 
     def _handle(self, signum, frame) -> None:
         self.requested = True
+        self.signum = signum
+
+    def finish(self) -> None:
+        """Put the previous handlers back; then, if a signal was caught, call the handler that
+        was installed for it before (e.g. submitit's requeue, which exits)."""
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous, previous = {}, self._previous.get(self.signum)
+        if self.requested and callable(previous):
+            previous(self.signum, None)

@@ -136,6 +136,7 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> Agent:
         optimizers={"critic": optim},
         update=update,
         after_batch=after_batch,
+        stateful={"target_updater": target_updater},
     )
 
 

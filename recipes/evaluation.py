@@ -17,7 +17,11 @@ def evaluate(env: EnvBase, policy: Callable, episodes: int, max_steps: int) -> f
     returns = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
-            rollout = env.rollout(max_steps, policy, break_when_any_done=True)
+            # the policy may live on the GPU, the environment on the CPU: each step's data
+            # goes to the policy's device and back
+            rollout = env.rollout(
+                max_steps, policy, break_when_any_done=True, auto_cast_to_device=True
+            )
             returns.append(rollout["next", "episode_reward"][-1].sum().item())
     return float(np.mean(returns))
 

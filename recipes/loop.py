@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -24,6 +25,7 @@ from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import TensorDictPrioritizedReplayBuffer, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.objectives import HardUpdate
 from tqdm import tqdm
 
 from recipes.checkpointing import Checkpointer, GracefulExit, rng_state, set_rng_state
@@ -57,6 +59,9 @@ class Agent:
             recipe compiles what it can of it (:func:`recipes.compiling.accelerate`).
         after_batch: called after each collected batch with the frame count (exploration
             schedules).
+        stateful: name -> object with ``state_dict()`` / ``load_state_dict()`` whose state the
+            checkpoints carry beside the loss's: TorchRL's target updaters (``HardUpdate``
+            counts updates to its next copy).
     """
 
     loss: nn.Module
@@ -65,6 +70,7 @@ class Agent:
     optimizers: dict[str, torch.optim.Optimizer]
     update: Callable[[TensorDictBase, int], TensorDictBase]
     after_batch: Callable[[int], None] = field(default=lambda frames: None)
+    stateful: dict[str, Any] = field(default_factory=dict)
 
 
 Builder = Callable[[DictConfig, EnvBase, torch.device], Agent]
@@ -212,7 +218,6 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     agent = build(cfg, probe_env, device)
     probe_env.close()
     eval_env = make_env(cfg, train=False)
-    eval_env.set_seed(cfg.seed + 10_000)
     buffer = make_replay_buffer(cfg, run_dir)
     reward_scaling = make_reward_scaling(cfg, device)
 
@@ -233,6 +238,12 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
             # the collector starts new episodes: no return is running
             reward_scaling.running_return.zero_()
         frames, updates = state["frames"], state["updates"]
+        saved = state.get("stateful", {})
+        for name, obj in agent.stateful.items():
+            if name in saved:
+                obj.load_state_dict(saved[name])
+            elif isinstance(obj, HardUpdate):  # a checkpoint from before updaters were saved
+                obj.counter = updates % obj.value_network_update_interval
         set_rng_state(state["rng"])
         truncate_csv_logs(run_dir, frames)
         print(f"resumed from {latest} at {frames} frames, {updates} updates", flush=True)
@@ -274,6 +285,7 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
                 "collect_policy": agent.collect_policy.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in agent.optimizers.items()},
                 "rng": rng_state(),
+                "stateful": {k: obj.state_dict() for k, obj in agent.stateful.items()},
                 **(
                     {"reward_scaling": reward_scaling.state_dict()}
                     if reward_scaling is not None
@@ -317,6 +329,9 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
             bar.set_postfix(postfix)
             last_log = frames
         if _due(frames, last_eval, b.eval_every) or done:
+            # seeded from the frame count: the same episodes at a given frame whether or not the
+            # run was interrupted and resumed before it
+            eval_env.set_seed(int(cfg.seed) + 10_000 + frames)
             agent.eval_policy.eval()
             ret = evaluate(
                 eval_env,
@@ -332,10 +347,11 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
             save()
             last_ckpt = frames
         if exit_flag.requested:
-            print(f"SIGTERM: checkpoint written at {frames} frames, exiting", flush=True)
+            print(f"{exit_flag.name}: checkpoint written at {frames} frames, exiting", flush=True)
             break
     bar.close()
     collector.shutdown()
     eval_env.close()
     metrics["frames"] = frames
+    exit_flag.finish()  # a caught preemption signal goes on to submitit's requeue
     return metrics

@@ -106,7 +106,12 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> Agent:
         return step(sample)
 
     return Agent(
-        loss=loss, collect_policy=actor, eval_policy=actor, optimizers=optimizers, update=update
+        loss=loss,
+        collect_policy=actor,
+        eval_policy=actor,
+        optimizers=optimizers,
+        update=update,
+        stateful={"target_updater": target_updater},
     )
 
 

@@ -134,6 +134,7 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> Agent:
         eval_policy=actor,
         optimizers={"actor": actor_optim, "critic": critic_optim},
         update=update,
+        stateful={"target_updater": target_updater},
     )
 
 

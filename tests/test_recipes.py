@@ -672,3 +672,100 @@ def test_cudagraph_update_matches_the_eager_update(algo, tmp_path):
         torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-5, msg=name)
     cfg = tiny(algo, tmp_path / "run", "device=cuda", "compile.cudagraphs=true")
     assert train(cfg, algo, BUILDERS[algo])["frames"] == cfg.collector.total_frames
+
+
+def test_a_resumed_run_keeps_the_target_copy_schedule_and_the_evaluation_episodes(
+    tmp_path, monkeypatch
+):
+    """Run A goes to 300 frames at once; run B stops at 200 (its final checkpoint) and is
+    relaunched to 300. HardUpdate's counter (updates to the next copy) is checkpointed, so both
+    end with the same counter, which is their update count modulo the copy interval; each
+    evaluation's episodes start from the same state whether or not the run was resumed
+    before it (the evaluation environment is seeded from the frame count)."""
+    from recipes import loop
+
+    real_evaluate = loop.evaluate
+    starts: dict[str, list[torch.Tensor]] = {"A": [], "B": []}
+    run = ["A"]
+
+    def spy(env, policy, episodes, max_steps):
+        first = []
+
+        def recording(td):
+            if not first:
+                first.append(td["observation"].clone())
+            return policy(td)
+
+        value = real_evaluate(env, recording, episodes, max_steps)
+        starts[run[0]].append(first[0])
+        return value
+
+    monkeypatch.setattr(loop, "evaluate", spy)
+    every = "env.budget.cpu.target_update_every=10"
+    train(tiny("dqn", tmp_path / "A", every, "collector.total_frames=300"), "dqn", dqn.build)
+    run[0] = "B"
+    train(tiny("dqn", tmp_path / "B", every), "dqn", dqn.build)
+    train(tiny("dqn", tmp_path / "B", every, "collector.total_frames=300"), "dqn", dqn.build)
+    states = [
+        torch.load(tmp_path / r / "checkpoints" / "frames_000000000300" / "state.pt",
+                   weights_only=False)
+        for r in ("A", "B")
+    ]
+    assert states[0]["updates"] == states[1]["updates"] and states[0]["updates"] % 10 != 0
+    for state in states:
+        assert state["stateful"]["target_updater"]["counter"] == state["updates"] % 10
+    assert len(starts["A"]) == len(starts["B"]) == 3
+    for a, b in zip(starts["A"], starts["B"], strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.equal(starts["A"][0], starts["A"][2])  # three different episodes
+
+
+def test_a_preemption_signal_writes_a_checkpoint_then_reaches_submitits_handler(tmp_path):
+    """submitit installs its requeue-and-exit handler for SIGUSR2 (SLURM's warning before the
+    time limit, sent by submitit's local executor too). The run must first write a checkpoint,
+    then hand the signal to that handler; the requeued job resumes from the checkpoint."""
+    calls = []
+
+    def submitit_like(signum, frame):
+        pointer = tmp_path / "checkpoints" / "latest"
+        calls.append((signum, pointer.read_text().strip() if pointer.is_file() else None))
+        raise SystemExit(-1)
+
+    def build(cfg, env, device):
+        agent = dqn.build(cfg, env, device)
+        after_batch = agent.after_batch
+
+        def signalling(frames):
+            after_batch(frames)
+            if frames >= 100 and not calls:
+                os.kill(os.getpid(), signal.SIGUSR2)
+
+        agent.after_batch = signalling
+        return agent
+
+    cfg = tiny("dqn", tmp_path, "env.budget.cpu.checkpoint_every=100000")
+    previous = signal.signal(signal.SIGUSR2, submitit_like)
+    try:
+        with pytest.raises(SystemExit):
+            train(cfg, "dqn", build)
+        assert signal.getsignal(signal.SIGUSR2) is submitit_like  # put back before the call
+    finally:
+        signal.signal(signal.SIGUSR2, previous)
+    assert len(calls) == 1 and calls[0][0] == signal.SIGUSR2
+    saved = int(calls[0][1].split("_")[1])
+    assert 100 <= saved < 200
+    assert train(cfg, "dqn", dqn.build)["frames"] == 200
+    steps = _steps(tmp_path, "train/updates")
+    assert steps == sorted(set(steps)) and steps[-1] == 200
+
+
+@pytest.mark.skipif(
+    not torch.cuda.is_available(),
+    reason="needs CUDA: a policy on the GPU evaluated in an environment on the CPU",
+)
+@pytest.mark.parametrize("algo", ["dqn", "sac"])
+def test_a_gpu_run_evaluates_its_policy_in_a_cpu_environment(algo, tmp_path):
+    # the evaluation environment is built on the CPU; its rollout moves each step's data to
+    # the policy's device and back
+    metrics = train(tiny(algo, tmp_path, "device=cuda"), algo, BUILDERS[algo])
+    assert np.isfinite(metrics["eval/return"])

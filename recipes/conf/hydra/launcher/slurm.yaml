@@ -1,5 +1,6 @@
 # SLURM through hydra-submitit-launcher: one job per run of the sweep. Runs resume from their
-# checkpoints when requeued (SIGTERM before the time limit writes one), so long horizons can
+# checkpoints when requeued (SLURM's SIGUSR2, signal_delay_s before the time limit, writes one
+# before submitit requeues the job), so long horizons can
 # span several allocations. Set partition/account for your cluster, e.g.
 #   hydra.launcher.partition=gpu hydra.launcher.account=myproject
 defaults:
