@@ -368,3 +368,49 @@ def test_adaptive_loads_checkpoints_of_the_log_half_width_layout():
     support.load_state_dict(state)
     assert (support.v_min.item(), support.v_max.item()) == (-38.0, 42.0)
     assert support.num_updates.item() == 7
+
+
+@pytest.mark.parametrize("centre,spread", [(100.0, 0.01), (1e3, 1.0), (1e5, 30.0), (1e6, 100.0)])
+def test_running_stats_keeps_its_spread_far_from_zero_in_float32(centre, spread):
+    """The half-width is k times the moving standard deviation; its reference here is the
+    same moving averages of the raw moments, E[y^2] - E[y]^2, in float64 (exact enough at these
+    scales), fed the float32 targets the support sees. float32 raw moments would lose the
+    spread to cancellation (at 1e5 +- 30 they give a standard deviation of 0)."""
+    gen = torch.Generator().manual_seed(0)
+    support = RunningStatsSupport(-1.0, 1.0, 51, k=3.0, momentum=0.05)
+    mean = sq_mean = 0.0
+    for i in range(200):
+        y = (centre + spread * torch.randn(256, generator=gen, dtype=torch.float64)).float()
+        support.update(y)
+        w = 1.0 if i == 0 else 0.05
+        y64 = y.double()
+        mean = (1 - w) * mean + w * y64.mean().item()
+        sq_mean = (1 - w) * sq_mean + w * y64.pow(2).mean().item()
+    expected = 3.0 * math.sqrt(sq_mean - mean**2)
+    half = 0.5 * (support.v_max.double() - support.v_min.double()).item()
+    assert half == pytest.approx(expected, rel=1e-2)
+    assert support.v_min.dtype == torch.float32
+
+
+def test_running_stats_loads_checkpoints_of_the_raw_moment_layout():
+    """torchrl_ahl 0.1 stored the moving average of y^2; such checkpoints still load."""
+    support = RunningStatsSupport(-1.0, 1.0, 11)
+    state = {**support.state_dict(), "target_mean": torch.tensor(2.0)}
+    del state["target_var"]
+    state["target_sq_mean"] = torch.tensor(13.0)  # variance 9
+    support.load_state_dict(state)
+    assert support.target_var.item() == 9.0
+
+
+def test_a_collapsed_interval_stays_wide_enough_to_resolve_its_bins():
+    """Constant targets of 1e5 give RunningStats a spread of 0: the interval keeps a floor
+    wide enough that float32 resolves every bin edge there (1e-3 alone would round to
+    v_min == v_max), so the encoding stays a probability vector."""
+    support = RunningStatsSupport(-1.0, 1.0, 51)
+    target = torch.full((64,), 1e5)
+    support.update(target)
+    edges = support.edges
+    assert bool((edges[1:] > edges[:-1]).all())
+    probs = support.encode(target)
+    assert bool(torch.isfinite(probs).all())
+    torch.testing.assert_close(probs.sum(-1), torch.ones(64))

@@ -409,8 +409,12 @@ class IntervalSupport(Support):
     @torch.no_grad()
     def _set_centred(self, centre: Tensor, half: Tensor, accept: Tensor) -> None:
         """The interval ``[centre - half, centre + half]``, where ``accept``; ``half`` at least
-        ``_MIN_HALF_WIDTH``, so that ``v_min < v_max`` whatever the strategy produced."""
-        half = half.clamp_min(_MIN_HALF_WIDTH)
+        ``_MIN_HALF_WIDTH`` and ``4 num_bins eps |centre|`` (each bin at least 4 ulps wide), so
+        that ``v_min < v_max`` with distinct bin edges whatever the strategy produced."""
+        # and wide enough that the dtype resolves its bins far from 0 (at 1e5 in float32 a
+        # half-width of 1e-3 rounds to v_min == v_max): each bin at least 4 ulps of the centre
+        floor = (4.0 * self.num_bins * torch.finfo(centre.dtype).eps) * centre.abs()
+        half = torch.maximum(half.clamp_min(_MIN_HALF_WIDTH), floor)
         self.lower.copy_(torch.where(accept, centre - half, self.lower))
         self.upper.copy_(torch.where(accept, centre + half, self.upper))
 
@@ -800,9 +804,13 @@ class NormalisedRewardSupport(_RewardSupport):
 class RunningStatsSupport(IntervalSupport):
     """Support ``mean +- k * std`` of the Bellman targets, tracked by moving averages.
 
-    The first and second moments of the targets are exponential moving averages of the batch
-    moments (the first batch initialises them). A simple non-learning baseline for the
-    adaptive support.
+    The mean and the variance of the targets are exponential moving averages of the batch
+    moments (the first batch initialises them): the mean ``m <- (1 - w) m + w mu_b`` and the
+    variance about it, ``v <- (1 - w) v + w s_b^2 + w (1 - w) (mu_b - m)^2`` with the batch
+    mean ``mu_b`` and variance ``s_b^2`` (the same ``EMA(y^2) - EMA(y)^2`` as moving averages
+    of the raw moments, without their cancellation: at targets of 1e5 with a spread of 30,
+    float32 raw moments give a standard deviation of 0). A simple non-learning baseline for
+    the adaptive support.
 
     Args:
         v_min, v_max: initial interval.
@@ -827,20 +835,33 @@ class RunningStatsSupport(IntervalSupport):
         self.k = _check_positive("k", k)
         self.momentum = _check_unit_interval("momentum", momentum)
         self.register_buffer("target_mean", torch.zeros(()))
-        self.register_buffer("target_sq_mean", torch.zeros(()))
+        self.register_buffer("target_var", torch.zeros(()))
         self.register_buffer("initialised", torch.zeros((), dtype=torch.bool))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # checkpoints of torchrl_ahl 0.1 stored the moving average of y^2, not the variance
+        if prefix + "target_sq_mean" in state_dict and prefix + "target_var" not in state_dict:
+            sq_mean = state_dict.pop(prefix + "target_sq_mean")
+            mean = state_dict[prefix + "target_mean"]
+            state_dict[prefix + "target_var"] = (sq_mean - mean.pow(2)).clamp_min(0.0)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _update(
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
         with torch.no_grad():
             weight = torch.where(self.initialised, self.momentum, 1.0).to(target.dtype)
-            mean = torch.lerp(self.target_mean, target.mean(), weight)
-            sq_mean = torch.lerp(self.target_sq_mean, target.pow(2).mean(), weight)
+            batch_mean = target.mean()
+            batch_var = (target - batch_mean).pow(2).mean()
+            mean = torch.lerp(self.target_mean, batch_mean, weight)
+            # the mixture's variance about the new mean: centred terms only
+            var = torch.lerp(self.target_var, batch_var, weight) + weight * (1.0 - weight) * (
+                batch_mean - self.target_mean
+            ).pow(2)
             self.target_mean.copy_(torch.where(accept, mean, self.target_mean))
-            self.target_sq_mean.copy_(torch.where(accept, sq_mean, self.target_sq_mean))
+            self.target_var.copy_(torch.where(accept, var, self.target_var))
             self.initialised.logical_or_(accept)
-            std = (self.target_sq_mean - self.target_mean.pow(2)).clamp_min(0.0).sqrt()
+            std = self.target_var.sqrt()
             self._set_interval(
                 self.target_mean - self.k * std, self.target_mean + self.k * std, accept
             )
