@@ -97,6 +97,12 @@ def check_collector(cfg: DictConfig) -> None:
         raise ValueError(
             f"optim.updates_per_batch={cfg.optim.updates_per_batch} must be 0 or more"
         )
+    size, batch = int(cfg.replay_buffer.size), int(cfg.optim.batch_size)
+    if size < batch:
+        raise ValueError(
+            f"replay_buffer.size={size} is smaller than optim.batch_size={batch}: the buffer "
+            f"never holds a batch and the run would never update; set replay_buffer.size>={batch}"
+        )
 
 
 def budget(cfg: DictConfig) -> DictConfig:

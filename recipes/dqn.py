@@ -91,7 +91,8 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> Agent:
     loss.make_value_estimator(gamma=cfg.optim.gamma)
     if cfg.env.kind == "atari":
         # a lost life is terminal for the value target (no bootstrapping past it), while the
-        # episode goes on: the loss reads "end-of-life" as its done and terminated keys
+        # episode goes on: the loss reads "end-of-life" (a lost life or a termination, not a
+        # truncation; recipes.environments) as its done and terminated keys
         EndOfLifeTransform().register_keys(loss)
     b = budget(cfg)
     exploration = EGreedyModule(

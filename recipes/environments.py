@@ -1,8 +1,10 @@
 """The environments of the recipes, with the preprocessing each kind needs.
 
 Kinds (``env.kind``): ``gym`` (CartPole, Pendulum, Gymnasium MuJoCo v5), ``minatar`` (Young &
-Tian 2019, through its gymnasium registration), ``atari`` (ALE through ale-py, Machado et al.
-2018's protocol) and ``dmc`` (DMControl through TorchRL's ``DMControlEnv``).
+Tian 2019, through its gymnasium registration), ``atari`` (ALE through ale-py, with the DQN
+protocol of Mnih et al. 2015: up to 30 no-op starts, a lost life terminal for the value target
+in training, no sticky actions unless ``env.sticky_actions=0.25`` asks for Machado et al. 2018's)
+and ``dmc`` (DMControl through TorchRL's ``DMControlEnv``).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ def _atari_base(cfg_env: DictConfig) -> EnvBase:
 
     gym.register_envs(ale_py)
     # ALE does no frame skipping itself; AtariPreprocessing skips 4 frames and max-pools the last
-    # two, takes up to 30 no-op starts, converts to 84x84 grayscale (Machado et al. 2018)
+    # two, takes up to 30 no-op starts, converts to 84x84 grayscale (Mnih et al. 2015)
     env = gym.make(
         f"ALE/{cfg_env.name}-v5",
         frameskip=1,
@@ -96,7 +98,9 @@ def make_env(cfg: DictConfig, *, train: bool, device: torch.device | str = "cpu"
             CatFrames(N=4, dim=-3, in_keys=["observation"]),
         ]
         if train:
-            transforms.append(EndOfLifeTransform())
+            # a lost life or a real termination ends the value target; a time-limit
+            # truncation (ALE's 108,000 frames) does not: bootstrapping continues past it
+            transforms.append(EndOfLifeTransform(done_key="terminated"))
             if e.clip_rewards:
                 transforms.append(RewardClipping(-1.0, 1.0))
     else:

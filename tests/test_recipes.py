@@ -133,6 +133,7 @@ INVALID = [
      "collector.num_envs x collector.num_workers = 3 x 1 = 3"),
     ("sac", "collector.env_batching=threads",
      "collector.env_batching=threads is unknown; valid choices: parallel, serial"),
+    ("dqn", "replay_buffer.size=8", "replay_buffer.size=8 is smaller than optim.batch_size=16"),
     # no GPU here: refused before any environment starts, naming the option and what it needs
     ("td3", "compile.cudagraphs=true",
      "compile.cudagraphs=true needs the update on a CUDA device: set device=cuda"),
@@ -501,6 +502,35 @@ def test_dqn_atari_end_of_life_is_terminal_for_the_value_target(loss, tmp_path):
         out = agent.loss(data)
         bootstrapped = (out["target_min"] != 1) | (out["target_max"] != 1)
         assert bool(bootstrapped) != lost_life, f"lost_life={lost_life}"
+
+
+@pytest.mark.parametrize("game", ["Breakout", "Pong"])
+def test_atari_end_of_life_is_a_lost_life_or_a_termination_never_a_truncation(
+    game, tmp_path, monkeypatch
+):
+    """The training environment's "end-of-life" (what the loss reads as terminated) is, at
+    every step, a drop of the lives counter or a real termination: an episode cut by ALE's
+    time limit (shortened here to 800 emulator frames, 200 agent steps) is still bootstrapped.
+    Breakout (5 lives) checks the lost lives, Pong (none) the truncation."""
+    import gymnasium as gym
+
+    make = gym.make
+    monkeypatch.setattr(
+        gym, "make", lambda *a, **k: make(*a, max_num_frames_per_episode=800, **k)
+    )
+    cfg = tiny("dqn", tmp_path, "env=atari", f"env.name={game}")
+    env = make_env(cfg, train=True)
+    env.set_seed(0)
+    td = env.rollout(400, break_when_any_done=True)
+    lives = torch.cat([td["lives"][:1], td["next", "lives"]]).reshape(-1)
+    lost = (lives[1:] < lives[:-1]).reshape(-1)
+    terminated = td["next", "terminated"].reshape(-1)
+    eol = td["next", "end-of-life"].reshape(-1)
+    assert torch.equal(eol, lost | terminated)
+    if game == "Breakout":
+        assert bool(lost.any())
+    else:
+        assert bool(td["next", "truncated"][-1]) and not bool(eol[-1])
 
 
 # --- vectorised environments ------------------------------------------------------------------

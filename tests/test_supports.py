@@ -156,6 +156,15 @@ def test_target_scaled_support_hand_worked():
     assert (support.v_min.item(), support.v_max.item()) == pytest.approx((-22.0, 22.0))
 
 
+def test_target_scaled_support_in_symlog_space_scales_the_values():
+    """Method 1 is xi = eta * max |y| in value units; with symlog the bound is that value's
+    symlog, not eta times the targets' symlog (which would give (1 + max|y|)^eta - 1)."""
+    support = TargetScaledSupport(-10.0, 10.0, 11, eta=1.1, symlog=True)
+    support.update(torch.tensor([-3.0, 1000.0, 4.0]))
+    assert F.symexp(support.v_max).item() == pytest.approx(1100.0, rel=1e-5)
+    assert F.symexp(support.v_min).item() == pytest.approx(-1100.0, rel=1e-5)
+
+
 def test_reward_range_support_hand_worked():
     support = RewardRangeSupport(-10.0, 10.0, 11, gamma=0.9)
     support.update(torch.zeros(3), torch.tensor([-2.0, 3.0, 0.5]))
@@ -347,6 +356,8 @@ BAD_ARGUMENTS = [
     (RunningStatsSupport, dict(k=-2.0), "k must be > 0"),
     (RunningStatsSupport, dict(momentum=1.5), r"momentum must lie in \(0, 1\]"),
     (RunningStatsSupport, dict(v_min=3.0, v_max=3.0), "v_min must be < v_max"),
+    # distinct floats that float32, the interval's dtype, stores as one
+    (TargetScaledSupport, dict(v_min=1e8, v_max=1e8 + 4), "are equal in torch.float32"),
 ]
 
 

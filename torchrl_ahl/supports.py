@@ -398,6 +398,11 @@ class IntervalSupport(Support):
         super().__init__(num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
         self.register_buffer("lower", torch.tensor(v_min))
         self.register_buffer("upper", torch.tensor(v_max))
+        if not self.lower < self.upper:  # distinct in float64, equal once stored
+            raise ValueError(
+                f"v_min={v_min} and v_max={v_max} are equal in {self.lower.dtype} (the default "
+                f"dtype the interval is stored in): widen the interval"
+            )
 
     def _bounds(self) -> tuple[Tensor, Tensor]:
         return self.lower, self.upper
@@ -705,7 +710,8 @@ class TargetScaledSupport(IntervalSupport):
     def _update(
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
-        half = self.eta * target.abs().max()
+        # eta scales max |y| in value units; with symlog the targets arrive in symlog space
+        half = self._to_space(self.eta * self._from_space(target).abs().max())
         self._set_interval(-half, half, accept)
 
 
@@ -1124,9 +1130,11 @@ class DySELSupport(IntervalSupport):
       width ``w`` held constant in the gradient. CE and truncated mass are dimensionless, so
       this makes the multiplier that balances the width independent of the task's value scale
       (in raw units it grows with the values, and a dual step of 1e-3 would need about
-      ``value scale / 1e-3`` updates to reach it). The constrained optimum (the narrowest
-      support whose mean truncated mass is ``epsilon``) is unchanged; ``alpha`` (default 0.01)
-      then weighs one bin of width against the cross-entropy;
+      ``value scale / 1e-3`` updates to reach it). Without the CE term (no logits) the
+      constrained optimum (the narrowest support whose mean truncated mass is ``epsilon``) is
+      the paper's; with it, the width's weight against CE differs from the paper's raw-unit
+      penalty by the factor ``1 / w``: ``alpha`` (default 0.01) weighs one bin of width
+      against the cross-entropy;
     - ``CE`` needs the critic's logits: losses pass them to :meth:`Support.update`
       (``logits=``); called without them (synthetic streams) the objective is the width
       penalty and the constraint alone;

@@ -10,7 +10,7 @@ algo: dqn
 network:
   hidden: [128, 128] # MLP torso for vector observations (MinAtar and Atari use their own nets)
 dqn:
-  double_dqn: false
+  double_dqn: false  # MSE and categorical losses; c51 (TorchRL's) always takes the online net's action
   eps_start: 1.0
   eps_end: 0.05
 collector:

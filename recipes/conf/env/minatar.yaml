@@ -1,6 +1,7 @@
 # MinAtar (Young & Tian 2019): Asterix, Breakout, Freeway, Seaquest, SpaceInvaders on a
 # 10x10xC grid, the CPU-scale stand-in for Atari. env.name=<Game>. Paper preset: the MinAtar
-# paper's DQN (5M frames, 100k buffer, target every 1000 updates, epsilon 1 -> 0.1 over 100k).
+# paper's DQN (5M frames, 100k buffer, target every 1000 updates, epsilon from 1 over 100k
+# frames; the paper ends at 0.1, the recipe at dqn.eps_end=0.05 unless told dqn.eps_end=0.1).
 kind: minatar
 actions: discrete
 name: Breakout
