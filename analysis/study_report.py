@@ -13,7 +13,9 @@ projection-error plots, per-task table), and into ``--out/figures/tables.md`` th
   "D4RL": ``(R - R_random) / (R_expert - R_random)`` with their reference returns); other
   tasks ``(R - R_0) / (R_top - R_0)`` with ``R_0`` the mean first evaluation of the task over
   all its runs (the untrained policies) and ``R_top`` the best final return of any run on the
-  task (0: no learning, 1: the best run here). Per method the IQM and mean over all tasks and
+  task (0: no learning, 1: the best run here); a run whose final evaluation is not finite (it
+  diverged) scores 0, and ``R_0`` and ``R_top`` are taken over finite returns. Per method the
+  IQM and mean over all tasks and
   seeds, with 95% bootstrap intervals that resample seeds within each task (Agarwal et al.
   2021);
 - Q3: final return per method and reward scale, and the IQM over all scales and seeds;
@@ -110,11 +112,13 @@ def normalised_scores(groups) -> dict[str, dict[str, np.ndarray]]:
             r0, top = reference
         else:
             firsts = [_first(r, "eval/return") for runs in methods.values() for r in runs]
-            r0 = float(np.mean([f for f in firsts if f is not None]))
-            top = max(float(v.max()) for v in finals.values() if len(v))
+            r0 = float(np.mean([f for f in firsts if f is not None and np.isfinite(f)]))
+            top = max((float(v[np.isfinite(v)].max()) for v in finals.values()
+                       if np.isfinite(v).any()), default=r0)
         scale = top - r0 if abs(top - r0) > 1e-8 else 1.0
         for m, v in finals.items():
-            out[m][task] = (v - r0) / scale
+            # a diverged run (a non-finite final return) scores as no learning at all
+            out[m][task] = np.where(np.isfinite(v), (v - r0) / scale, 0.0)
     return out
 
 

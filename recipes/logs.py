@@ -4,7 +4,6 @@ of every loss output, and ``run.json`` (what the run is, for :mod:`analysis.repo
 from __future__ import annotations
 
 import json
-import math
 import os
 from pathlib import Path
 
@@ -54,11 +53,13 @@ def last_logged_step(run_dir: Path, name: str = "eval/return") -> int | None:
 
 
 def log_metrics(logger: Logger | None, metrics: dict[str, float], step: int) -> None:
-    """Log every finite metric at ``step`` (frames)."""
+    """Log every metric at ``step`` (frames), NaN and infinities included: a diverged run's
+    last evaluation is a row of its log (the reports score it as a failure), not a missing
+    one that would make the run look unfinished or its previous evaluation look final."""
     if logger is None:
         return
     for name, value in metrics.items():
-        if value is not None and math.isfinite(float(value)):
+        if value is not None:
             logger.log_scalar(name, float(value), step=step)
 
 

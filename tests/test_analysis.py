@@ -286,3 +286,26 @@ def test_study2_q3_aggregates_each_environment_on_its_own(tmp_path):
     assert "Not in the aggregate" not in named["q3_aggregate"]
     for env in ("CartPole-v1", "Pendulum-v1"):
         assert (tmp_path / "figures" / "q3" / f"profiles_{env}.png").stat().st_size > 1000
+
+
+def test_a_diverged_run_is_logged_complete_and_scores_as_no_learning(tmp_path):
+    """A seed whose final evaluation is NaN (a NaN action gives NaN rewards) has that row in
+    its log, so the study counts it as finished, and it scores 0, the untrained level, instead
+    of being dropped (which would favour unstable methods) or poisoning the task's R_top."""
+    from omegaconf import OmegaConf
+
+    from analysis import study2_report
+    from recipes.logs import log_metrics, make_logger
+
+    for seed, final in ((0, 10.0), (1, float("nan")), (2, 5.0)):
+        _study2_run(tmp_path, "A", "mse", seed, 0.0)
+        run = tmp_path / "A" / "mse" / f"seed{seed}"
+        (run / "logs" / "scalars" / "eval" / "return.csv").unlink()
+        logger = make_logger(OmegaConf.create({"logger": {"backend": "csv"}}), run)
+        log_metrics(logger, {"eval/return": 0.0}, 1000)
+        log_metrics(logger, {"eval/return": final}, 2000)
+    groups, unfinished = study2_report.complete(report.find_runs([tmp_path]))
+    assert unfinished == [] and [len(v) for v in groups.values()] == [3]
+    scores = study2_report.score_matrices(groups)
+    # R_0 = 0 (every first evaluation), R_top = 10 (the best finite final)
+    np.testing.assert_allclose(scores["mse"]["sac/A"], [1.0, 0.0, 0.5])
