@@ -799,3 +799,15 @@ def test_a_gpu_run_evaluates_its_policy_in_a_cpu_environment(algo, tmp_path):
     # the policy's device and back
     metrics = train(tiny(algo, tmp_path, "device=cuda"), algo, BUILDERS[algo])
     assert np.isfinite(metrics["eval/return"])
+
+
+def test_c51_has_as_many_atoms_as_network_num_bins(tmp_path):
+    """``network.num_bins`` sizes every categorical loss's output, C51's atoms too, so that a
+    sweep over bin counts compares C51 at the same resolution."""
+    cfg = tiny("dqn", tmp_path, "loss=c51", "network.num_bins=21")
+    env = make_env(cfg, train=True)
+    agent = dqn.build(cfg, env, torch.device("cpu"))
+    env.close()
+    atoms = agent.loss.value_network_params["support"]
+    assert atoms.numel() == 21
+    assert (atoms.min().item(), atoms.max().item()) == (cfg.loss.v_min, cfg.loss.v_max)

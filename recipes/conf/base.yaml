@@ -29,7 +29,7 @@ replay_buffer:
   size: ${env.budget.${preset}.buffer_size}
   storage: tensor    # tensor (RAM) or memmap (disk, for Atari-size buffers)
   prioritized: false
-  alpha: 0.6
+  alpha: 0.6   # priority = td_error ** alpha: td_error is |delta| in SAC, delta^2 in DQN and TD3
   beta: 0.4
   prefetch: null
 logger:
