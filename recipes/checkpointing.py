@@ -126,8 +126,9 @@ class GracefulExit:
     def finish(self) -> None:
         """Put the previous handlers back; then, if a signal was caught, call the handler that
         was installed for it before (e.g. submitit's requeue, which exits)."""
-        for sig, previous in self._previous.items():
-            signal.signal(sig, previous)
-        self._previous, previous = {}, self._previous.get(self.signum)
+        previous = self._previous.get(self.signum)
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
         if self.requested and callable(previous):
             previous(self.signum, None)

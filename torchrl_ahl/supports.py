@@ -398,10 +398,13 @@ class IntervalSupport(Support):
         super().__init__(num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
         self.register_buffer("lower", torch.tensor(v_min))
         self.register_buffer("upper", torch.tensor(v_max))
-        if not self.lower < self.upper:  # distinct in float64, equal once stored
+        # the resolution every update keeps (_set_centred) holds for the given interval too
+        floor = self._resolvable_half_width(torch.lerp(self.lower, self.upper, 0.5))
+        if not 0.5 * (self.upper - self.lower) >= floor:
             raise ValueError(
                 f"v_min={v_min} and v_max={v_max} are equal in {self.lower.dtype} (the default "
-                f"dtype the interval is stored in): widen the interval"
+                f"dtype the interval is stored in) or too close for it to resolve {num_bins} "
+                f"bins there: the half-width must be at least {floor.item():.3g}"
             )
 
     def _bounds(self) -> tuple[Tensor, Tensor]:
@@ -411,15 +414,18 @@ class IntervalSupport(Support):
     def _set_interval(self, lower: Tensor, upper: Tensor, accept: Tensor) -> None:
         self._set_centred(torch.lerp(lower, upper, 0.5), 0.5 * (upper - lower), accept)
 
+    def _resolvable_half_width(self, centre: Tensor) -> Tensor:
+        """The narrowest half-width whose bins the dtype resolves around ``centre`` (at 1e5 in
+        float32 a half-width of 1e-3 rounds to ``v_min == v_max``): each bin at least 4 ulps of
+        the centre, ``4 num_bins eps |centre|``."""
+        return (4.0 * self.num_bins * torch.finfo(centre.dtype).eps) * centre.abs()
+
     @torch.no_grad()
     def _set_centred(self, centre: Tensor, half: Tensor, accept: Tensor) -> None:
         """The interval ``[centre - half, centre + half]``, where ``accept``; ``half`` at least
-        ``_MIN_HALF_WIDTH`` and ``4 num_bins eps |centre|`` (each bin at least 4 ulps wide), so
-        that ``v_min < v_max`` with distinct bin edges whatever the strategy produced."""
-        # and wide enough that the dtype resolves its bins far from 0 (at 1e5 in float32 a
-        # half-width of 1e-3 rounds to v_min == v_max): each bin at least 4 ulps of the centre
-        floor = (4.0 * self.num_bins * torch.finfo(centre.dtype).eps) * centre.abs()
-        half = torch.maximum(half.clamp_min(_MIN_HALF_WIDTH), floor)
+        ``_MIN_HALF_WIDTH`` and :meth:`_resolvable_half_width`, so that ``v_min < v_max`` with
+        distinct bin edges whatever the strategy produced."""
+        half = torch.maximum(half.clamp_min(_MIN_HALF_WIDTH), self._resolvable_half_width(centre))
         self.lower.copy_(torch.where(accept, centre - half, self.lower))
         self.upper.copy_(torch.where(accept, centre + half, self.upper))
 
