@@ -588,3 +588,120 @@ def test_the_loss_mask_hides_positions_from_the_support_and_the_diagnostics(algo
     torch.testing.assert_close(out["out_of_range_fraction"], diag["out_of_range"].mean())
     torch.testing.assert_close(out["target_max"], full.seen[0][valid].max())
     assert out["nonfinite_target_fraction"] == 0
+
+
+def _keyed_loss(algo, support, logits_key):
+    # a loss whose critic writes its logits under ``logits_key``, no set_keys called
+    if algo == "dqn":
+        torch.manual_seed(0)
+        spec = OneHot(N_ACTIONS)
+        actor = CategoricalQValueActor(
+            mlp(OBS, N_ACTIONS * BINS), support, spec, logits_key=logits_key
+        )
+        return AHLGaussianDQNLoss(actor, action_space=spec)
+    torch.manual_seed(1)
+    return LOSSES[algo](support, critic=_critic(support, logits_key=logits_key))
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_the_critics_logits_key_is_read_without_set_keys(algo):
+    # a critic of this package names its logits key: the loss reads it, and trains exactly as
+    # the same loss pointed at the key by hand
+    field = "action_value_logits" if algo == "dqn" else "state_action_value_logits"
+    data = _data(discrete=algo == "dqn")
+    adopted = _keyed_loss(algo, FixedSupport(-5.0, 5.0, BINS), "my_logits")
+    assert getattr(adopted.tensor_keys, field) == "my_logits"
+    by_hand = _keyed_loss(algo, FixedSupport(-5.0, 5.0, BINS), "my_logits")
+    by_hand.set_keys(**{field: "my_logits"})
+    out, expected = _call(adopted, data), _call(by_hand, data)
+    torch.testing.assert_close(out[CRITIC_LOSS[algo]], expected[CRITIC_LOSS[algo]])
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_logits_under_another_key_name_both_keys_and_the_fix(algo):
+    field = "action_value_logits" if algo == "dqn" else "state_action_value_logits"
+    support = AdaptiveSupport(-1.0, 1.0, BINS)
+    loss = _keyed_loss(algo, support, "my_logits")
+    loss.set_keys(**{field: "elsewhere"})
+    with pytest.raises(KeyError, match=rf"'elsewhere'.*set_keys\({field}='my_logits'\)"):
+        _call(loss, _data(discrete=algo == "dqn", reward_scale=10.0))
+    assert support.num_updates.item() == 0  # refused before the support moved
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_an_unknown_reduction_is_refused_at_construction(algo):
+    from torchrl_ahl.baselines import MSEDQNLoss, MSESACLoss, MSETD3Loss
+
+    with pytest.raises(ValueError, match=r"reduction='avg'.*'mean', 'sum', 'none'"):
+        LOSSES[algo](FixedSupport(-5.0, 5.0, BINS), reduction="avg")
+    mse = {"dqn": MSEDQNLoss, "sac": MSESACLoss, "td3": MSETD3Loss}[algo]
+    if algo == "dqn":
+        args = (dqn_actor(FixedSupport(-5.0, 5.0, BINS), OBS, N_ACTIONS)[0],)
+    else:
+        actor = (sac_actor if algo == "sac" else td3_actor)(OBS, ACT)[0]
+        args = (actor, plain_critic(OBS, ACT))
+    with pytest.raises(ValueError, match=r"MSE\w+Loss got reduction='avg'"):
+        mse(*args, reduction="avg")
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+@pytest.mark.parametrize("count", [0, -1, 1.5, True])
+def test_a_critic_count_below_one_is_refused(algo, count):
+    with pytest.raises(ValueError, match=rf"num_qvalue_nets={count!r}: it must be an integer"):
+        LOSSES[algo](FixedSupport(-5.0, 5.0, BINS), num_qvalue_nets=count)
+
+
+def test_multi_discrete_action_spaces_are_refused():
+    # the value of a multi-discrete action is a sum over its sub-actions, not one histogram
+    from torchrl.data import Binary, MultiOneHot
+
+    support = FixedSupport(-5.0, 5.0, BINS)
+    actor, _ = dqn_actor(support, OBS, N_ACTIONS)
+    with pytest.raises(ValueError, match=r"action_space='mult_one_hot'.*'one_hot', 'categorical'"):
+        AHLGaussianDQNLoss(actor, action_space="mult_one_hot")
+    for spec in (MultiOneHot([2, 3]), Binary(3)):
+        with pytest.raises(ValueError, match=rf"{type(spec).__name__} spec.*OneHot or Categorical"):
+            CategoricalQValueActor(mlp(OBS, 5 * BINS), support, spec)
+
+
+def test_the_actor_never_picks_a_masked_action():
+    from tensordict import TensorDict
+
+    support = FixedSupport(-5.0, 5.0, BINS)
+    torch.manual_seed(0)
+    spec = OneHot(N_ACTIONS)
+    actor = CategoricalQValueActor(
+        mlp(OBS, N_ACTIONS * BINS), support, spec, action_mask_key="action_mask"
+    )
+    obs = torch.randn(64, OBS)
+    unmasked = actor(
+        TensorDict(
+            observation=obs,
+            action_mask=torch.ones(64, N_ACTIONS, dtype=torch.bool),
+            batch_size=[64],
+        )
+    )
+    greedy = unmasked["action_value"].argmax(-1)
+    # forbid each row's greedy action: the choice is the best of the others
+    mask = torch.ones(64, N_ACTIONS, dtype=torch.bool)
+    mask[torch.arange(64), greedy] = False
+    out = actor(TensorDict(observation=obs, action_mask=mask, batch_size=[64]))
+    best_allowed = unmasked["action_value"].masked_fill(~mask, -float("inf")).argmax(-1)
+    assert torch.equal(out["action"].argmax(-1), best_allowed)
+    assert not (out["action"].bool() & ~mask).any()
+
+
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_a_reward_support_refuses_another_discount_than_the_targets(algo):
+    # RewardRangeSupport's interval is r / (1 - gamma): under targets discounted by 0.9 a
+    # support built for 0.99 would put most bins above any reachable value
+    data = _data(discrete=algo == "dqn")
+    loss = LOSSES[algo](RewardRangeSupport(-1.0, 1.0, BINS, gamma=0.99))
+    with pytest.raises(ValueError, match=r"gamma=0\.9 but its RewardRangeSupport.*gamma=0\.99"):
+        loss.make_value_estimator(gamma=0.9)
+    loss.make_value_estimator(gamma=0.99)  # the same discount: accepted
+    assert torch.isfinite(_call(loss, data)[CRITIC_LOSS[algo]])
+    # TorchRL's default estimator (gamma 0.99), built lazily on the first forward
+    lazy = LOSSES[algo](RewardRangeSupport(-1.0, 1.0, BINS, gamma=0.9))
+    with pytest.raises(ValueError, match=r"gamma=0\.99 but its RewardRangeSupport.*gamma=0\.9\b"):
+        _call(lazy, data)

@@ -425,3 +425,38 @@ def test_a_collapsed_interval_stays_wide_enough_to_resolve_its_bins():
     probs = support.encode(target)
     assert bool(torch.isfinite(probs).all())
     torch.testing.assert_close(probs.sum(-1), torch.ones(64))
+
+
+@pytest.mark.parametrize("cast", ["bfloat16", "half"])
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_a_half_precision_cast_keeps_the_support_in_float32(name, cast):
+    # a network cast to half precision (with its support: the decoder moves it) must not round
+    # the interval's state to 8 or 11 bits: the support adapts exactly as one never cast
+    plain, cast_one = STRATEGIES[name](), STRATEGIES[name]()
+    if cast == "half":
+        cast_one.half()
+    else:
+        cast_one.to(torch.bfloat16)
+    assert all(
+        b.dtype in (torch.float32, torch.float64)
+        for b in cast_one.buffers()
+        if b.is_floating_point()
+    )
+    _feed(plain, 30)
+    _feed(cast_one, 30)
+    for key, value in plain.state_dict().items():
+        assert torch.equal(cast_one.state_dict()[key], value), key
+
+
+def test_dtype_casts_leave_the_constants_exact():
+    # the float64 constants and their float32 copies keep their dtypes and values through any
+    # sequence of casts; the interval follows float32 <-> float64 casts
+    fresh, cast = AdaptiveSupport(-1.0, 1.0, 51), AdaptiveSupport(-1.0, 1.0, 51)
+    cast.half().float().double()
+    assert cast.lower.dtype == torch.float64
+    cast.float()
+    assert cast.lower.dtype == torch.float32
+    for name in ("_unit_edges", "_grid", "_scaled_edges", "_d_value"):
+        for suffix in ("", "_f32"):
+            assert getattr(cast, name + suffix).dtype == getattr(fresh, name + suffix).dtype
+            assert torch.equal(getattr(cast, name + suffix), getattr(fresh, name + suffix))

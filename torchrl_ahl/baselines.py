@@ -30,6 +30,7 @@ from torchrl_ahl.objectives import (
     TARGET_KEYS,
     DQNTargetMixin,
     check_batch,
+    check_loss_options,
     loss_mask,
     summarise_diagnostics,
 )
@@ -78,6 +79,7 @@ class MSEDQNLoss(DQNTargetMixin, DQNLoss):
     out_keys = ["loss", *TARGET_KEYS]
 
     def __init__(self, value_network: nn.Module, *, loss_function: str = "l2", **kwargs) -> None:
+        check_loss_options(type(self).__name__, kwargs)
         super().__init__(value_network, loss_function=loss_function, **kwargs)
 
     @dispatch
@@ -104,6 +106,7 @@ class MSESACLoss(SACLoss):
     ``SACLoss._compute_target_v2`` computes. Same arguments as ``SACLoss``."""
 
     def __init__(self, actor_network: nn.Module, qvalue_network: nn.Module, **kwargs) -> None:
+        check_loss_options(type(self).__name__, kwargs)
         kwargs.setdefault("loss_function", "l2")
         super().__init__(actor_network, qvalue_network, **kwargs)
         self.__dict__["_pending_target"] = None
@@ -144,6 +147,7 @@ class MSETD3Loss(TD3Loss):
     out_keys = [*TD3Loss.out_keys, *TARGET_KEYS]
 
     def __init__(self, actor_network: nn.Module, qvalue_network: nn.Module, **kwargs) -> None:
+        check_loss_options(type(self).__name__, kwargs)
         kwargs.setdefault("loss_function", "l2")
         super().__init__(actor_network, qvalue_network, **kwargs)
 

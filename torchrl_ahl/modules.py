@@ -26,6 +26,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data import TensorSpec
+from torchrl.data.utils import _find_action_space
 from torchrl.modules import DistributionalQValueModule, QValueModule
 
 from torchrl_ahl.supports import Support
@@ -177,6 +178,8 @@ class CategoricalQValueActor(TensorDictSequential):
         in_keys: the network's input keys (default ``["observation"]``).
         logits_key: where the logits are written (default ``"action_value_logits"``).
         action_value_key: where the decoded values are written (default ``"action_value"``).
+        action_mask_key: a boolean ``(..., num_actions)`` entry of the allowed actions, passed
+            to TorchRL's ``QValueModule`` (masked actions are never chosen); default none.
 
     Saving and loading: as for :class:`CategoricalQValueCritic`, ``state_dict()`` holds the
     weights and the support's state and ``load_state_dict()`` restores both; the trained
@@ -207,7 +210,15 @@ class CategoricalQValueActor(TensorDictSequential):
         in_keys: Sequence[NestedKey] = ("observation",),
         logits_key: NestedKey = "action_value_logits",
         action_value_key: NestedKey = "action_value",
+        action_mask_key: NestedKey | None = None,
     ) -> None:
+        space_name = _find_action_space(spec)
+        if space_name not in ("one_hot", "categorical"):
+            raise ValueError(
+                f"CategoricalQValueActor got a {type(spec).__name__} spec (action space "
+                f"{space_name!r}): it needs a OneHot or Categorical spec, one value (one "
+                "histogram) per action"
+            )
         space = getattr(spec, "space", None)
         num_actions = int(space.n) if hasattr(space, "n") else int(spec.shape[-1])
         head = nn.Sequential(network, BinsView(num_actions, support.num_bins))
@@ -216,7 +227,11 @@ class CategoricalQValueActor(TensorDictSequential):
             TensorDictModule(
                 SupportDecoder(support), in_keys=[logits_key], out_keys=[action_value_key]
             ),
-            break_ties(QValueModule(spec=spec, action_value_key=action_value_key)),
+            break_ties(
+                QValueModule(
+                    spec=spec, action_value_key=action_value_key, action_mask_key=action_mask_key
+                )
+            ),
         )
         self.spec = spec
         self.logits_key = logits_key

@@ -44,6 +44,7 @@ The baselines (TorchRL's MSE losses and C51 with the same diagnostics) are in
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -93,6 +94,24 @@ def check_batch(loss: nn.Module, tensordict: TensorDictBase) -> None:
             f"{type(loss).__name__} got an empty batch (tensordict batch_size="
             f"{tuple(tensordict.batch_size)}): sample at least one transition"
         )
+
+
+REDUCTIONS = (None, "mean", "sum", "none")
+"""The ``reduction`` values TorchRL's losses accept (``None`` is ``"mean"``)."""
+
+
+def check_loss_options(loss: str, options: dict) -> None:
+    """Refuse a ``reduction`` or ``num_qvalue_nets`` among a loss's keyword ``options`` that
+    TorchRL would accept at construction and fail on only later (an unknown reduction in the
+    first forward, after the support has already moved; no critic in a vmap error), with an
+    error naming ``loss``, the argument and the accepted values."""
+    reduction = options.get("reduction")
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"{loss} got reduction={reduction!r}: it must be one of {REDUCTIONS}")
+    if "num_qvalue_nets" in options:
+        n = options["num_qvalue_nets"]
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"{loss} got num_qvalue_nets={n!r}: it must be an integer >= 1")
 
 
 def loss_mask(loss: LossModule, tensordict: TensorDictBase, like: Tensor) -> Tensor | None:
@@ -181,6 +200,61 @@ class _CategoricalCriticMixin:
                 "the loss: build both from the same Support instance"
             )
         self.support = support
+        # a critic of this package names the key it writes its logits under: read them there
+        written = getattr(critic, "logits_key", None)
+        field = self._logits_field
+        if written is not None and getattr(self.tensor_keys, field) == getattr(
+            self.default_keys, field
+        ):
+            self.set_keys(**{field: written})
+
+    #: the ``tensor_keys`` field naming the critic's logits
+    _logits_field = "state_action_value_logits"
+
+    def _logits(self, tensordict: TensorDictBase) -> Tensor:
+        """The critic's logits in ``tensordict`` (written by the critic's call), or a
+        ``KeyError`` that names the key read, the key the critic writes and the fix."""
+        key = getattr(self.tensor_keys, self._logits_field)
+        logits = tensordict.get(key, default=None)
+        if logits is None:
+            critic = self._critic_module()[0]
+            written = getattr(critic, "logits_key", None)
+            hint = (
+                f"; the critic writes them under {written!r}: call "
+                f"loss.set_keys({self._logits_field}={written!r})"
+                if written is not None
+                else "; point loss.set_keys(" + self._logits_field + "=...) at the key the "
+                "critic writes its (..., num_bins) logits under"
+            )
+            raise KeyError(
+                f"{type(self).__name__} found no critic logits under {key!r} in the critic's "
+                f"output{hint}"
+            )
+        return logits
+
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        """TorchRL's ``make_value_estimator``, refusing a discount other than the support's
+        when the support has one (the reward heuristics' interval ``r / (1 - gamma)``): a
+        support built for ``gamma=0.99`` under targets discounted by 0.9 puts most of its bins
+        above any reachable value."""
+        out = super().make_value_estimator(value_type, **hyperparams)
+        self._check_discount()
+        return out
+
+    def _check_discount(self) -> None:
+        support = getattr(self, "support", None)  # None while TorchRL's __init__ runs
+        estimator = getattr(self, "_value_estimator", None)
+        wanted = getattr(support, "gamma", None)
+        gamma = getattr(estimator, "gamma", None)
+        if wanted is None or gamma is None:
+            return
+        gamma = float(gamma)
+        if not math.isclose(gamma, wanted, rel_tol=1e-6, abs_tol=1e-7):
+            raise ValueError(
+                f"{type(self).__name__}'s value estimator discounts with gamma={gamma:.6g} but "
+                f"its {type(support).__name__} was built with gamma={wanted}: build the support "
+                f"with gamma={gamma:.6g} or call loss.make_value_estimator(gamma={wanted})"
+            )
 
     def _cross_entropy(
         self, logits: Tensor, target: Tensor, valid: Tensor | None = None
@@ -389,6 +463,9 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
     out_keys = ["loss", *DIAGNOSTIC_KEYS, *TARGET_KEYS]
+    _logits_field = "action_value_logits"
+    #: the action spaces whose chosen action has one value, hence one histogram
+    ACTION_SPACES = ("one_hot", "categorical")
 
     def __init__(
         self,
@@ -401,6 +478,7 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
         reduction: str | None = None,
         use_prioritized_weights: str | bool = "auto",
     ) -> None:
+        check_loss_options(type(self).__name__, {"reduction": reduction})
         super().__init__(
             value_network,
             delay_value=delay_value,
@@ -409,6 +487,13 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
             reduction=reduction,
             use_prioritized_weights=use_prioritized_weights,
         )
+        if self.action_space not in self.ACTION_SPACES:
+            # a multi-discrete action's value is a sum of per-sub-action values, not one
+            # histogram: the cross-entropy of summed logits would train another quantity
+            raise ValueError(
+                f"{type(self).__name__} got action_space={self.action_space!r}: a categorical "
+                f"critic needs one of {self.ACTION_SPACES} (one value per chosen action)"
+            )
         self._init_support(value_network, support)
 
     def _critic_module(self) -> tuple[nn.Module, TensorDictBase]:
@@ -423,9 +508,7 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
         # targets masked; the diagnostics. Guarded by tests/test_parity_torchrl.py.
         check_batch(self, tensordict)
         td_copy, action, pred_val_index = self._online_values(tensordict)
-        logits = _select_action_logits(
-            self.action_space, action, td_copy.get(self.tensor_keys.action_value_logits)
-        )
+        logits = _select_action_logits(self.action_space, action, self._logits(td_copy))
         target_value = self.td_target(td_copy)
         valid = loss_mask(self, tensordict, target_value)
         self.support.update(
@@ -522,6 +605,7 @@ class AHLGaussianSACLoss(_CategoricalCriticMixin, SACLoss):
         support: Support | None = None,
         **kwargs,
     ) -> None:
+        check_loss_options(type(self).__name__, kwargs)
         for unsupported in ("value_network", "loss_function"):
             if kwargs.get(unsupported) is not None:
                 raise ValueError(
@@ -559,7 +643,7 @@ class AHLGaussianSACLoss(_CategoricalCriticMixin, SACLoss):
             tensordict.select(*self.qvalue_network.in_keys, strict=False),
             self.qvalue_network_params,
         )
-        logits = tensordict_expand.get(self.tensor_keys.state_action_value_logits)
+        logits = self._logits(tensordict_expand)
         pred_val = tensordict_expand.get(self.tensor_keys.state_action_value).squeeze(-1)
         loss_qval, diagnostics = self._ensemble_critic_loss(
             tensordict, logits, target_value, weights
@@ -642,6 +726,7 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
         support: Support | None = None,
         **kwargs,
     ) -> None:
+        check_loss_options(type(self).__name__, kwargs)
         if kwargs.get("loss_function") is not None:
             raise ValueError(
                 "AHLGaussianTD3Loss does not take loss_function: it uses cross-entropy"
@@ -690,7 +775,7 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
             self.num_qvalue_nets, *tensordict.batch_size
         )
         current_td = self._vmap_qvalue_network00(qval_td, self.qvalue_network_params)
-        logits = current_td.get(self.tensor_keys.state_action_value_logits)
+        logits = self._logits(current_td)
         current_qvalue = current_td.get(self.tensor_keys.state_action_value).squeeze(-1)
         target_value = self.value_estimator.value_estimate(tensordict).squeeze(-1)
         loss_qval, diagnostics = self._ensemble_critic_loss(

@@ -162,6 +162,26 @@ class Support(nn.Module):
     def _register_constant(self, name: str, value: Tensor) -> None:
         self.register_buffer(name, value, persistent=False)
         self.register_buffer(name + "_f32", value.float(), persistent=False)
+        self.__dict__.setdefault("_constant_names", set()).update((name, name + "_f32"))
+
+    def _apply(self, fn, recurse: bool = True):
+        # .to(device) / .cuda() move every buffer; a dtype cast (the critic's or the loss's
+        # .double(), .to(torch.bfloat16), ...) reaches the interval's state but never casts it
+        # below float32 (half precision rounds a 1% step of the interval to 0.8% and has too
+        # little range for the Gaussian tails), and never casts the constants, which keep their
+        # float64 and float32 copies (see _constant) exact whatever was cast before
+        before = dict(self._buffers)
+        super()._apply(fn, recurse)
+        constants = self.__dict__.get("_constant_names", ())
+        for name, old in before.items():
+            new = self._buffers.get(name)
+            if old is None or new is None or not old.is_floating_point():
+                continue
+            if name in constants and new.dtype != old.dtype:
+                self._buffers[name] = old.to(new.device)
+            elif new.dtype in (torch.float16, torch.bfloat16):
+                self._buffers[name] = old.to(device=new.device, dtype=torch.float32)
+        return self
 
     def _constant(self, name: str, dtype: torch.dtype) -> Tensor:
         """The constant ``name`` in ``dtype``, without a copy for float32 and float64."""
