@@ -5,7 +5,7 @@ Every combination of recipe (``dqn`` on CartPole, ``sac`` and ``td3`` on Pendulu
 its config's defaults), loss group and mode (``eager``, ``compiled``: ``compile.enabled=true``,
 ``cudagraphs``: compiled and captured, CUDA only) is built once, its buffer filled and its
 update warmed up (compiled) first. Then each round times ``--frames`` frames (whole collected
-batches) of every combination back to back, in an order rotated from round to round, so that a
+batches) of every combination back to back, in a fresh random order each round, so that a
 machine whose speed drifts from minute to minute slows every combination alike. The table gives each
 combination's median frames/s with its interquartile range, and two ratios, each the median of
 the per-round ratios with its interquartile range: against ``mse`` in the same mode, and
@@ -19,6 +19,7 @@ against ``eager`` for the same loss.
 from __future__ import annotations
 
 import argparse
+import random
 import sys
 import tempfile
 import time
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bench_cli import at_least
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -38,8 +40,15 @@ from torchrl.data import TensorDictReplayBuffer  # noqa: E402
 from recipes import dqn, sac, td3  # noqa: E402
 from recipes.config import LOSSES, check_config, resolve_device, seed_everything  # noqa: E402
 from recipes.environments import make_env  # noqa: E402
-from recipes.loop import Agent, UpdateSchedule, learn, make_collector  # noqa: E402
+from recipes.loop import (  # noqa: E402
+    Agent,
+    UpdateSchedule,
+    learn,
+    make_collector,
+    make_reward_scaling,
+)
 from recipes.replay import make_replay_buffer  # noqa: E402
+from torchrl_ahl.rewards import SimbaV2RewardScaling  # noqa: E402
 
 BUILDERS = {"dqn": dqn.build, "sac": sac.build, "td3": td3.build}
 LOSS_CHOICES = ("mse", "hl_gauss", "ahl_gauss", "two_sided", "dysel")
@@ -62,6 +71,7 @@ class Pipeline:
     device: torch.device
     batch_size: int
     frames_per_batch: int
+    reward_scaling: SimbaV2RewardScaling | None = None
     updates: int = 0
     frames: int = 0
     seconds: list[float] = field(default_factory=list)
@@ -74,12 +84,17 @@ class Pipeline:
         """Collect ``batches`` batches, store them and make the updates they owe; frames/s."""
         start, frames = time.perf_counter(), 0
         for _ in range(batches):
-            batch = next(self._batches).reshape(-1)
+            batch = next(self._batches)
+            if self.reward_scaling is not None:  # loss=simba_v2, as train() does
+                self.reward_scaling.observe(batch)
+            batch = batch.reshape(-1)
             frames += batch.numel()
             self.buffer.extend(batch)
             if len(self.buffer) >= self.batch_size:
                 n = self.schedule(batch.numel())
-                _, self.updates = learn(self.agent, self.buffer, n, self.updates, self.device)
+                _, self.updates = learn(
+                    self.agent, self.buffer, n, self.updates, self.device, self.reward_scaling
+                )
                 self.collector.update_policy_weights_()
             self.agent.after_batch(self.frames + frames)
         if self.device.type == "cuda":
@@ -115,6 +130,7 @@ def build_pipeline(
         device=dev,
         batch_size=int(cfg.optim.batch_size),
         frames_per_batch=int(cfg.collector.frames_per_batch),
+        reward_scaling=make_reward_scaling(cfg, dev),
     )
 
 
@@ -156,14 +172,19 @@ def main(argv: list[str] | None = None) -> str:
         "--modes", default=None, help="default: eager,compiled (+cudagraphs on CUDA)"
     )
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--rounds", type=at_least(1), default=7)
     parser.add_argument(
         "--frames",
-        type=int,
+        type=at_least(1),
         default=200,
         help="frames per round and combination (rounded up to whole collected batches)",
     )
-    parser.add_argument("--warmup", type=int, default=3, help="batches before timing")
+    parser.add_argument(
+        "--warmup",
+        type=at_least(1),
+        default=3,
+        help="batches before timing (at least 1: a compiled update compiles in its first)",
+    )
     parser.add_argument(
         "--set",
         nargs="*",
@@ -210,8 +231,9 @@ def main(argv: list[str] | None = None) -> str:
                             flush=True,
                         )
                         pipelines.append(p)
+            shuffle = random.Random(0)
             for r in range(args.rounds):
-                order = pipelines[r % len(pipelines) :] + pipelines[: r % len(pipelines)]
+                order = shuffle.sample(pipelines, len(pipelines))  # a fresh order each round
                 for p in order:
                     p.rates.append(p.run(-(-args.frames // p.frames_per_batch)))
                 print(f"round {r + 1}/{args.rounds} done", flush=True)
@@ -221,8 +243,8 @@ def main(argv: list[str] | None = None) -> str:
         torch.set_flush_denormal(False)
     device = torch.cuda.get_device_name() if cuda else f"CPU ({torch.get_num_threads()} threads)"
     header = (
-        f"{args.rounds} interleaved rounds of {args.frames} frames each, "
-        f"{device}, torch {torch.__version__}"
+        f"{args.rounds} interleaved rounds of at least {args.frames} frames each (whole "
+        f"collected batches), {device}, torch {torch.__version__}"
     )
     out = header + "\n\n" + table(pipelines)
     print(out, flush=True)

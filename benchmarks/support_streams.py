@@ -16,12 +16,15 @@ The streams (``U[a, b]``: uniform targets; coverage is computed exactly, not sam
 - ``shrink``: from [-1000, 1000], ``U[-5, 5]`` for 5,000 updates;
 - ``one_signed``: from [-1, 1], ``U[-1000, 0]`` for 3,000 updates;
 - ``collapse``: from [-1, 1], ``U[0, 1e4]`` for 2,000 updates, then ``U[0, 10]`` for 10,000
-  (``cover`` counts the updates after the switch until the width is below 2x the new range);
+  (``cover`` counts the updates after the switch until the width is below 2x the new range
+  with 99% of the new targets inside);
 - ``drift``: from [-1, 1], ``U[-a, 2a]`` with ``a`` growing 1% every 100 updates, 10,000
-  updates (``covered`` is the worst coverage after 100 updates of warm-up);
+  updates (``covered`` is the worst coverage after 100 updates of warm-up, ``-`` for a stream
+  shortened below that);
 - ``gaussian``: from [-1, 1], ``N(30, 20^2)`` for 6,000 updates (range: +-3 sd; ``covered`` is
-  the Gaussian mass inside); ``drift%`` and ``flips`` are the width's relative change and the
-  number of reversals of its direction over the last 1,000 updates.
+  the Gaussian mass inside); ``spread%`` and ``flips`` are the width's spread (its largest
+  over its smallest value, minus 1) and the number of reversals of its direction over the last
+  1,000 updates.
 
 Usage: ``.venv/bin/python benchmarks/support_streams.py [--scale 0.1] [--markdown]``
 (``--scale`` shortens every stream, for a smoke run).
@@ -35,6 +38,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+from bench_cli import positive
 
 from torchrl_ahl.supports import (
     AdaptiveSupport,
@@ -107,7 +111,7 @@ def run_stream(name: str, strategy: str, scale: float = 1.0, seed: int = 0) -> d
     start, phases = STREAMS[name]
     support = STRATEGIES[strategy](*start)
     gen = torch.Generator().manual_seed(seed)
-    cover, worst, widths, t = None, 1.0, [], 0
+    cover, worst, widths, t = None, None, [], 0
     for index, phase in enumerate(phases):
         last = index == len(phases) - 1
         for step in range(max(1, int(phase.updates * scale))):
@@ -123,12 +127,13 @@ def run_stream(name: str, strategy: str, scale: float = 1.0, seed: int = 0) -> d
             covered = _coverage(v_min, v_max, low, high, phase.gaussian)
             if last:
                 if name == "collapse":
-                    if cover is None and v_max - v_min < 2 * (high - low):
+                    narrow = v_max - v_min < 2 * (high - low)
+                    if cover is None and narrow and covered >= 0.99:
                         cover = step + 1
                 elif cover is None and covered >= 0.99:
                     cover = t
                 if step >= 100:
-                    worst = min(worst, covered)
+                    worst = covered if worst is None else min(worst, covered)
     inside = max(0.0, min(v_max, high) - max(v_min, low))
     tail = widths[-1000:]
     changes = [b - a for a, b in zip(tail, tail[1:], strict=False) if b != a]
@@ -139,24 +144,29 @@ def run_stream(name: str, strategy: str, scale: float = 1.0, seed: int = 0) -> d
         "cover": "-" if cover is None else str(cover),
         "width/range": f"{(v_max - v_min) / (high - low):.3g}",
         "wasted": f"{1 - inside / (v_max - v_min):.1%}",
-        "covered": f"{(worst if name == 'drift' else covered):.1%}",
-        "drift%": f"{max(tail) / min(tail) - 1:.1%}",
+        "covered": _percent(worst) if name == "drift" else _percent(covered),
+        "spread%": f"{max(tail) / min(tail) - 1:.1%}",
         "flips": str(flips),
         "interval": f"[{v_min:.4g}, {v_max:.4g}]",
     }
 
 
-def main() -> None:
+def _percent(share: float | None) -> str:
+    return "-" if share is None else f"{share:.1%}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse the flags and print one row per stream and strategy."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scale", type=float, default=1.0, help="shorten every stream")
+    parser.add_argument("--scale", type=positive, default=1.0, help="shorten every stream")
     parser.add_argument("--streams", nargs="*", default=list(STREAMS), choices=list(STREAMS))
     parser.add_argument("--strategies", nargs="*", default=list(STRATEGIES))
     parser.add_argument("--markdown", action="store_true", help="print a Markdown table")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     unknown = sorted(set(args.strategies) - set(STRATEGIES))
     if unknown:
         parser.error(f"--strategies: unknown {unknown}; valid choices: {', '.join(STRATEGIES)}")
-    columns = ["stream", "strategy", "cover", "width/range", "wasted", "covered", "drift%"]
+    columns = ["stream", "strategy", "cover", "width/range", "wasted", "covered", "spread%"]
     columns += ["flips", "interval"]
     if args.markdown:
         print("| " + " | ".join(columns) + " |")

@@ -31,6 +31,7 @@ import statistics
 import time
 
 import torch
+from bench_cli import at_least
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torchrl._utils import compile_with_warmup
@@ -319,15 +320,16 @@ def report(name: str, bins: int, times: dict[str, list[float]]) -> list[str]:
     return lines
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    """Parse the flags, time every algorithm's methods and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
-    parser.add_argument("--bins", type=int, default=101, help="bins for SAC and TD3")
-    parser.add_argument("--dqn-bins", type=int, default=51)
-    parser.add_argument("--repeats", type=int, default=40, help="interleaved rounds")
-    parser.add_argument("--steps", type=int, default=5, help="updates per method per round")
-    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--bins", type=at_least(2), default=101, help="bins for SAC and TD3")
+    parser.add_argument("--dqn-bins", type=at_least(2), default=51)
+    parser.add_argument("--repeats", type=at_least(1), default=40, help="interleaved rounds")
+    parser.add_argument("--steps", type=at_least(1), default=5, help="updates per method per round")
+    parser.add_argument("--threads", type=at_least(1), default=None)
     parser.add_argument(
         "--clock",
         choices=list(CLOCKS),
@@ -341,7 +343,7 @@ def main() -> None:
         help="torch.compile every method's update (compiled against compiled; compiling takes "
         "about 1.5 minutes per method on a 2-core CPU)",
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     random.seed(0)
@@ -354,8 +356,8 @@ def main() -> None:
         "(median of rounds), per-round ratios as median [first quartile, third quartile]"
     )
     print(
-        f"{'algo':5} {'bins':>4} {'method':10} {'ms':>9}   {'/mse':>6} {'[IQR]':14}"
-        f"   {'/hl_gauss':>6} {'[IQR]':14}"
+        f"{'algo':5} {'bins':>4} {'method':10} {'ms':>9}   {'/mse [IQR]':21}"
+        f"   {'/hl_gauss [IQR]':21}"
     )
     for name in args.algos:
         bins = args.dqn_bins if name == "dqn" else args.bins

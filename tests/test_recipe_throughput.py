@@ -50,3 +50,35 @@ def test_unknown_choices_name_the_option_and_the_accepted_values():
         bench.main(["--algos", "sac", "--losses", "c51"])
     with pytest.raises(ValueError, match="--modes=cudagraphs needs --device=cuda"):
         bench.main(["--modes", "cudagraphs"])
+
+
+def test_simba_v2_pipelines_scale_rewards_as_train_does(tmp_path, monkeypatch):
+    # loss=simba_v2 divides the sampled rewards by its running scale: the benchmark's pipeline
+    # observes every collected batch and hands the scaling to each update, as train() does
+    from torchrl_ahl.rewards import SimbaV2RewardScaling
+
+    calls = {"observe": 0, "scale": 0}
+    observe, scale = SimbaV2RewardScaling.observe, SimbaV2RewardScaling.__call__
+
+    def counted_observe(self, batch):
+        calls["observe"] += 1
+        return observe(self, batch)
+
+    def counted_scale(self, sample):
+        calls["scale"] += 1
+        return scale(self, sample)
+
+    monkeypatch.setattr(SimbaV2RewardScaling, "observe", counted_observe)
+    monkeypatch.setattr(SimbaV2RewardScaling, "__call__", counted_scale)
+    overrides = [*TINY, "collector.frames_per_batch=10", "optim.updates_per_batch=10"]
+    p = bench.build_pipeline("sac", "simba_v2", "eager", "cpu", overrides, tmp_path)
+    p.run(3)
+    assert calls == {"observe": 3, "scale": p.updates} and p.updates == 20
+    p.collector.shutdown()
+
+
+@pytest.mark.parametrize("flag", ["--rounds", "--frames", "--warmup"])
+def test_counts_below_one_are_refused_naming_the_flag(flag, capsys):
+    with pytest.raises(SystemExit):
+        bench.main([flag, "0"])
+    assert f"argument {flag}: must be an integer >= 1, got 0" in capsys.readouterr().err

@@ -61,3 +61,25 @@ def test_coverage_is_exact_for_uniform_and_gaussian_targets():
     # +-1.96 sd holds 95% of a Gaussian
     mass = support_streams._coverage(30 - 1.96 * 20, 30 + 1.96 * 20, 0, 1, (30.0, 20.0))
     assert abs(mass - 0.95) < 1e-4
+
+
+def test_collapse_counts_a_narrow_interval_as_covering_only_if_it_holds_the_targets():
+    """A fixed [-1, 1] is narrower than twice U[0, 10] from the start but holds 10% of it:
+    it never covers."""
+    row = support_streams.run_stream("collapse", "fixed", scale=0.01)
+    assert row["cover"] == "-"
+    assert row["covered"] == "10.0%"
+
+
+def test_a_drift_stream_shorter_than_its_warm_up_reports_no_coverage():
+    """``covered`` on drift is the worst coverage after 100 updates: a stream of 50 has none."""
+    row = support_streams.run_stream("drift", "fixed", scale=0.005)
+    assert row["covered"] == "-"
+
+
+def test_a_scale_that_is_not_positive_is_refused_naming_the_flag(capsys):
+    import pytest
+
+    with pytest.raises(SystemExit):
+        support_streams.main(["--scale", "-5"])
+    assert "argument --scale: must be > 0, got -5" in capsys.readouterr().err

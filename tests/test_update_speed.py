@@ -42,3 +42,14 @@ def test_mse_bins_regresses_the_mean_of_as_many_outputs_as_bins():
     per_action = bench._MeanOfOutputs(torch.nn.Identity(), actions=3)
     x = torch.arange(12.0).reshape(2, 6)  # 3 actions x 2 outputs: means of consecutive pairs
     torch.testing.assert_close(per_action(x), torch.tensor([[0.5, 2.5, 4.5], [6.5, 8.5, 10.5]]))
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "minimum"),
+    [("--repeats", "0", 1), ("--steps", "0", 1), ("--threads", "0", 1), ("--bins", "1", 2)],
+)
+def test_out_of_range_flags_are_refused_naming_the_flag(flag, value, minimum, capsys):
+    with pytest.raises(SystemExit):
+        bench.main([flag, value])
+    err = capsys.readouterr().err
+    assert f"argument {flag}: must be an integer >= {minimum}, got {value}" in err
