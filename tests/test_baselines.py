@@ -206,6 +206,23 @@ def test_c51_diagnostics_hand_worked():
     assert (out["v_min"].item(), out["v_max"].item()) == (-10.0, 10.0)
 
 
+def test_c51_diagnostics_hand_worked_below_the_support():
+    """The mirror case, reward -15: Tz_j = -15 + 0.99 z_j spans [-24.9, -5.1]; the atoms with
+    Tz_j < -10 are those with z_j < 5.05, j = 0..37: 38 of 51, clipped at the lower end."""
+    loss = C51DQNLoss(_c51_actor(uniform_target=True), gamma=GAMMA, delay_value=True)
+    data = _data(discrete=True, reward=torch.full((B, 1), -15.0))
+    out = loss(data.clone())
+    z = [-10.0 + 0.4 * j for j in range(ATOMS)]
+    clipped_mean = sum(max(-15.0 + GAMMA * zj, -10.0) for zj in z) / ATOMS
+    n_terminal = int(data["next", "terminated"].sum())
+    expected_error = ((B - n_terminal) * (clipped_mean + 15.0) + n_terminal * 5.0) / B
+    expected_mass = ((B - n_terminal) * 38 / 51 + n_terminal * 1.0) / B
+    assert out["out_of_range_fraction"].item() == pytest.approx(1.0)
+    assert out["truncated_mass"].item() == pytest.approx(expected_mass, rel=1e-5)
+    assert out["projection_error"].item() == pytest.approx(expected_error, rel=1e-5)
+    assert out["target_max"].item() == pytest.approx(-15.0, rel=1e-5)
+
+
 def test_c51_diagnostics_inside_the_support_use_the_double_dqn_action():
     """Reward 0.05: every Tz_j inside [-10, 10], no mass clipped; the target is the expected
     Tz of the target network's distribution at the online network's greedy next action."""
@@ -240,8 +257,9 @@ def test_break_ties_picks_the_first_of_tied_actions_and_otherwise_matches_torchr
     from torchrl_ahl import break_ties
 
     theirs, ours = _dqn_actor(), break_ties(_dqn_actor())
-    tied = TensorDict(action_value=torch.tensor([[1.0, 3.0, 3.0, 0.0], [2.0, 2.0, 2.0, 2.0]]),
-                      batch_size=[2])
+    tied = TensorDict(
+        action_value=torch.tensor([[1.0, 3.0, 3.0, 0.0], [2.0, 2.0, 2.0, 2.0]]), batch_size=[2]
+    )
     ref = theirs[-1](tied.clone())
     assert ref["action"].sum(-1).tolist() == [2, 4]  # the behaviour being fixed
     out = ours[-1](tied.clone())
@@ -267,11 +285,13 @@ def test_break_ties_lets_c51_train_on_actions_of_a_saturated_critic():
     assert acted["action"].tolist() == [[1, 0, 0, 0]] * B
     out = C51DQNLoss(actor, gamma=GAMMA, delay_value=True)(acted.clone())
     ref = DistributionalDQNLoss(_c51_actor(uniform_target=True), gamma=GAMMA, delay_value=True)(
-        acted.clone())
+        acted.clone()
+    )
     torch.testing.assert_close(out["loss"], ref["loss"])
     untied = _data(discrete=True, seed=1)
-    torch.testing.assert_close(break_ties(_c51_actor())(untied.clone())["action"],
-                               _c51_actor()(untied.clone())["action"])
+    torch.testing.assert_close(
+        break_ties(_c51_actor())(untied.clone())["action"], _c51_actor()(untied.clone())["action"]
+    )
 
 
 def test_categorical_actor_takes_one_action_when_decoded_values_tie():

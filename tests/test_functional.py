@@ -173,8 +173,7 @@ def test_truncated_mass_matches_scipy():
 @given(st.lists(st.floats(-50, 50), min_size=2, max_size=40, unique=True), st.floats(-60, 60))
 def test_two_hot_interpolates_exactly(centres, y):
     centres = torch.tensor(sorted(centres), dtype=torch.float64)
-    if (centres.diff() < 1e-6).any():
-        return
+    assume(not (centres.diff() < 1e-6).any())  # near-duplicate centres: drawn again, not passed
     target = torch.tensor(y, dtype=torch.float64)
     p = F.two_hot_probs(target, centres)
     assert (p >= 0).all() and p.sum().item() == pytest.approx(1.0, abs=1e-12)
@@ -263,8 +262,9 @@ def test_hl_gauss_uniform_far_targets_and_gradients():
     far = torch.tensor([1e12, -1e12, float("inf"), -float("inf"), 1e3], dtype=torch.float64)
     p = F.hl_gauss_probs_uniform(far, lower, upper, 30)
     assert torch.isfinite(p).all()
-    torch.testing.assert_close(p[:, -1], torch.tensor([1.0, 0.0, 1.0, 0.0, 1.0]).double(),
-                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        p[:, -1], torch.tensor([1.0, 0.0, 1.0, 0.0, 1.0]).double(), atol=1e-4, rtol=0
+    )
     targets = torch.tensor([-2.5, -1.0, 0.0, 0.4, 1.9, 3.5], dtype=torch.float64)
     assert torch.autograd.gradcheck(
         lambda lo, hi: F.hl_gauss_probs_uniform(targets, lo, hi, 12, 0.6), (lower, upper)
@@ -275,8 +275,9 @@ def test_hl_gauss_uniform_far_targets_and_gradients():
         return F.hl_gauss_probs(targets, lo + (hi - lo) * unit, 0.6 * (hi - lo) / 12)
 
     for a, b in zip(
-        torch.autograd.grad(F.hl_gauss_probs_uniform(targets, lower, upper, 12, 0.6).pow(2).sum(),
-                            (lower, upper)),
+        torch.autograd.grad(
+            F.hl_gauss_probs_uniform(targets, lower, upper, 12, 0.6).pow(2).sum(), (lower, upper)
+        ),
         torch.autograd.grad(general(lower, upper).pow(2).sum(), (lower, upper)),
         strict=True,
     ):
@@ -286,8 +287,12 @@ def test_hl_gauss_uniform_far_targets_and_gradients():
 def test_gaussian_bin_mass_against_erf_differences():
     """Twice the mass of each bin is ``erf(z_{i+1}) - erf(z_i)`` (float64, where that difference
     is exact enough), across the mean, on one side of it, and with an edge exactly at it."""
-    for z in (torch.linspace(-3.0, 2.0, 11), torch.linspace(0.5, 4.0, 8),
-              torch.linspace(-4.0, -0.5, 8), torch.tensor([-1.0, 0.0, 1.0])):
+    for z in (
+        torch.linspace(-3.0, 2.0, 11),
+        torch.linspace(0.5, 4.0, 8),
+        torch.linspace(-4.0, -0.5, 8),
+        torch.tensor([-1.0, 0.0, 1.0]),
+    ):
         z = z.double()
         expected = torch.erf(z[1:]) - torch.erf(z[:-1])
         torch.testing.assert_close(F.gaussian_bin_mass(z), expected, rtol=1e-12, atol=1e-15)
@@ -306,3 +311,26 @@ def test_finite_checks_match_torch_isfinite(dtype):
         batch = torch.cat([torch.full((7,), info.max, dtype=dtype), x[i : i + 1]])
         assert F._all_finite(batch).item() == torch.isfinite(batch).all().item(), x[i]
     assert F._all_finite(torch.empty(0, dtype=dtype)).item()
+
+
+@pytest.mark.parametrize(("num_bins", "ratio"), [(11, 5.0), (51, 2.0), (51, 0.75), (101, 3.0)])
+@pytest.mark.parametrize("sigmas_out", [6.5, 7.5, 7.99])
+@pytest.mark.parametrize("side", [-1.0, 1.0])
+def test_targets_up_to_8_sigmas_outside_keep_their_whole_histogram(
+    num_bins, ratio, sigmas_out, side
+):
+    """Up to 8 sigmas outside the support the encoding is the exact formula's, the far bins
+    included. There Z is itself a tail (1e-15), so a bin's share is a ratio of tails: the
+    reference takes each edge's tail on the target's side with math.erfc (exact in float64
+    however far out), ``p_j = (T_j - T_{j+1}) / (T_0 - T_m)`` ordered from the nearest edge."""
+    lo, hi = -1.0, 1.0
+    width = (hi - lo) / num_bins
+    y = (hi if side > 0 else lo) + side * sigmas_out * ratio * width
+    sigma = ratio * width
+    edges = [lo + j * width for j in range(num_bins + 1)]
+    # tail of the Gaussian beyond each edge, away from the target (the target lies outside)
+    tails = [0.5 * math.erfc(side * (y - e) / (math.sqrt(2) * sigma)) for e in edges]
+    masses = [abs(tails[j] - tails[j + 1]) for j in range(num_bins)]
+    expected = np.array(masses) / sum(masses)
+    got = F.hl_gauss_probs_uniform(torch.tensor(y, dtype=torch.float64), lo, hi, num_bins, ratio)
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-9, atol=1e-15)

@@ -197,14 +197,21 @@ def test_reductions(algo):
     torch.testing.assert_close(total[key], per_sample[key].sum())
 
 
-def test_dqn_cross_entropy_is_against_the_encoded_target():
+@pytest.mark.parametrize("moving", [False, True])
+def test_dqn_cross_entropy_is_against_the_encoded_target(moving):
     """The critic loss is -sum p(y) log softmax(logits), y the TD target, recomputed from the
     networks directly. (For SAC and TD3 the targets are TorchRL's; the diagnostics test checks
-    they reach the support.)"""
-    support = FixedSupport(-2.0, 2.0, BINS)
+    they reach the support.) With a support that moves in the forward (``moving``: AHL with a
+    large step, targets far outside), the target is encoded on the updated interval, the one
+    the support holds after the forward, not on the one it started from."""
+    support = AdaptiveSupport(-1.0, 1.0, BINS, lr=0.5) if moving else FixedSupport(-2.0, 2.0, BINS)
+    start = AdaptiveSupport(-1.0, 1.0, BINS) if moving else None
     loss = _dqn(support, reduction="none", delay_value=True)
-    data = _data(discrete=True)
+    data = _data(discrete=True, reward_scale=1.5 if moving else 1.0)
+    pre = copy.deepcopy(support.state_dict())
     out = _call(loss, data)
+    post = copy.deepcopy(support.state_dict())
+    support.load_state_dict(pre)  # the target was decoded on the interval before the update
     with torch.no_grad():
         with loss.target_value_network_params.to_module(loss.value_network):
             nxt = loss.value_network(data["next"].clone())
@@ -212,8 +219,13 @@ def test_dqn_cross_entropy_is_against_the_encoded_target():
         with loss.value_network_params.to_module(loss.value_network):
             cur = loss.value_network(data.clone())
         logits = (cur["action_value_logits"] * data["action"].unsqueeze(-1)).sum(-2)
+        support.load_state_dict(post)  # and encoded on the one after it
         expected = -(support.encode(target) * torch.log_softmax(logits, -1)).sum(-1)
     torch.testing.assert_close(out["loss"], expected)
+    if moving:  # the step was large: the initial interval's encoding is measurably another
+        assert support.v_max > 1.1
+        before = -(start.encode(target) * torch.log_softmax(logits, -1)).sum(-1)
+        assert not torch.allclose(out["loss"], before, rtol=1e-2)
 
 
 @pytest.mark.parametrize("algo", sorted(LOSSES))
@@ -588,6 +600,37 @@ def test_the_loss_mask_hides_positions_from_the_support_and_the_diagnostics(algo
     torch.testing.assert_close(out["out_of_range_fraction"], diag["out_of_range"].mean())
     torch.testing.assert_close(out["target_max"], full.seen[0][valid].max())
     assert out["nonfinite_target_fraction"] == 0
+    # a NaN reward in one valid row: 1 of the 10 valid targets (not of the 16 rows) is not finite
+    one_nan = _masked(data, key, valid, 0.0)
+    one_nan["next", "reward"][1] = float("nan")
+    out = _call(LOSSES[algo](FixedSupport(-1.0, 1.0, BINS)), one_nan)
+    torch.testing.assert_close(out["nonfinite_target_fraction"], torch.tensor(1 / 10))
+
+
+class LogitsRecordingSupport(FixedSupport):
+    """A fixed support that reads the critic's logits, as DySEL does, and remembers them."""
+
+    uses_logits = True
+
+    def _update(self, target, reward, accept, logits=None):
+        self.__dict__["logits"] = logits.clone()
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_the_support_reads_the_first_critics_logits(algo):
+    # the ensemble's logits are (critics, batch, bins); a support that uses logits gets those
+    # of member 0, computed here with its own parameters, and not another member's
+    support = LogitsRecordingSupport(-5.0, 5.0, BINS)
+    loss = LOSSES[algo](support)
+    data = _data()
+    _call(loss, data)
+    critic, params = loss.qvalue_network, loss.qvalue_network_params
+    members = []
+    for i in range(2):
+        with torch.no_grad(), params[i].to_module(critic):
+            members.append(critic(data.clone())["state_action_value_logits"])
+    torch.testing.assert_close(support.logits, members[0])
+    assert not torch.allclose(support.logits, members[1])
 
 
 def _keyed_loss(algo, support, logits_key):

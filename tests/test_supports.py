@@ -460,3 +460,69 @@ def test_dtype_casts_leave_the_constants_exact():
         for suffix in ("", "_f32"):
             assert getattr(cast, name + suffix).dtype == getattr(fresh, name + suffix).dtype
             assert torch.equal(getattr(cast, name + suffix), getattr(fresh, name + suffix))
+
+
+OVERFLOWS = {
+    # finite float32 inputs whose interval overflows the dtype in each strategy's arithmetic
+    "running_stats": (lambda: RunningStatsSupport(-10.0, 10.0, 51), [0.0, 0.0, 0.0, 1e20], None),
+    "reward_range": (lambda: RewardRangeSupport(-10.0, 10.0, 51), [0.0, 0.0], [1.0, -1e37]),
+    "reward_norm": (lambda: NormalisedRewardSupport(-10.0, 10.0, 51), [0.0, 0.0], [1.0, 1e37]),
+    "target_scaled": (lambda: TargetScaledSupport(-10.0, 10.0, 51), [3.2e38], None),
+    "adaptive_centred": (
+        lambda: AdaptiveSupport(-1.0, 1.0, 51, track_centre=True, centre_momentum=1.0),
+        [3e38, 3e38],
+        None,
+    ),
+    "two_sided": (lambda: TwoSidedAdaptiveSupport(-1.0, 1.0, 51), [-2e38, 2e38], None),
+}
+
+
+@pytest.mark.parametrize("name", sorted(OVERFLOWS))
+def test_an_interval_that_overflows_is_skipped_and_counted_not_taken(name):
+    # finite targets (or rewards) can still overflow a strategy's arithmetic; the support must
+    # then keep its interval and state, as for a batch holding a NaN, and adapt on as before
+    make, target, reward = OVERFLOWS[name]
+    support, twin = make(), make()
+    before = {k: v.clone() for k, v in support.state_dict().items()}
+    reward = None if reward is None else torch.tensor(reward)
+    support.update(torch.tensor(target), reward)
+    assert support.num_skipped_updates.item() == 1
+    for key, value in support.state_dict().items():
+        if key != "num_skipped_updates":
+            assert torch.equal(value, before[key]), key
+    # the skipped batch left nothing behind: the same stream then moves it exactly as a twin
+    # that never saw it
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        y, r = torch.randn(64, generator=gen) * 30, torch.randn(64, generator=gen)
+        support.update(y, r)
+        twin.update(y, r)
+    assert torch.isfinite(support.v_min) and torch.isfinite(support.v_max)
+    assert torch.equal(support.v_min, twin.v_min) and torch.equal(support.v_max, twin.v_max)
+
+
+def test_track_centre_moves_the_centre_by_its_momentum():
+    # one update on targets all 10 from centre 0: the centre moves a tenth of the way (not nine
+    # tenths: the lerp's weight is the momentum), whatever the width does
+    support = AdaptiveSupport(-1.0, 1.0, 51, track_centre=True, centre_momentum=0.1)
+    support.update(torch.full((64,), 10.0))
+    torch.testing.assert_close(support.centre, torch.tensor(1.0))
+
+
+def test_reward_range_keeps_its_interval_until_a_nonzero_reward():
+    # rewards of 0 only: r_min = r_max = 0, no range to scale, the given interval stays
+    support = RewardRangeSupport(-10.0, 10.0, 11, gamma=0.9)
+    support.update(torch.zeros(4), torch.zeros(4))
+    assert (support.v_min.item(), support.v_max.item()) == (-10.0, 10.0)
+    support.update(torch.zeros(4), torch.tensor([0.0, 1.0, 0.0, 0.0]))
+    torch.testing.assert_close(support.v_max, torch.tensor(10.0))  # 1 / (1 - 0.9)
+    assert support.v_min.item() == 0.0
+
+
+def test_two_hot_truncates_what_lies_beyond_the_outer_centres():
+    # centres of 4 bins on [-1, 1]: +-0.25 and +-0.75; two-hot clips a target beyond an outer
+    # centre onto it, so 0.9 is truncated (mass 1) though inside [v_min, v_max]
+    support = FixedSupport(-1.0, 1.0, 4, encoding="two_hot")
+    targets = torch.tensor([0.9, 0.5, -0.8, -0.7])
+    assert support.truncated_mass(targets).tolist() == [1.0, 0.0, 1.0, 0.0]
+    assert support.out_of_range(targets).tolist() == [False, False, False, False]

@@ -11,6 +11,7 @@ import math
 
 import pytest
 import torch
+from torch import Tensor
 
 from torchrl_ahl import functional as F
 from torchrl_ahl.supports import AdaptiveSupport, DySELSupport, TwoSidedAdaptiveSupport
@@ -521,3 +522,41 @@ def test_two_sided_bad_arguments(kwargs, message):
 def test_dysel_bad_arguments(kwargs, message):
     with pytest.raises(ValueError, match=message):
         DySELSupport(**kwargs)
+
+
+def _gap_in_bins(support: TwoSidedAdaptiveSupport, target: Tensor) -> Tensor:
+    # bins between each end and the batch's extreme beyond it: [lower side, upper side]
+    lo, hi = support.v_min, support.v_max
+    width = (hi - lo) / support.num_bins
+    return torch.stack([target.min() - lo, hi - target.max()]) / width
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_an_end_that_grows_alone_leaves_its_extreme_margin_bins_inside(seed):
+    """The docstring's promise for a growth (``grow_rate=1``): the extreme target ends
+    ``margin`` bins inside the new edge, whether the other end stands still or is shrinking
+    (it moves only ``shrink_rate`` of its way: the growth must be solved against where it
+    actually goes). A stream of wide batches, then narrow ones that start shrinks, with
+    outliers on one side at a time."""
+    gen = torch.Generator().manual_seed(seed)
+    support = TwoSidedAdaptiveSupport(-1.0, 1.0, 51, patience=2)
+    checked = {"still": 0, "shrinking": 0}
+    for step in range(800):
+        y = torch.rand(64, generator=gen) * 10 - 5
+        if step < 5:
+            y = y * 1000
+        if step > 50 and step % 37 == 0:  # one outlier beyond one end at a time
+            sign = (-1) ** (step // 37)
+            end = support.v_max if sign > 0 else -support.v_min
+            y[0] = sign * 1.2 * end
+        grows, shrinking = support.num_grow_steps.clone(), support.shrinking.clone()
+        support.update(y)
+        grew = support.num_grow_steps > grows
+        if grew.sum() != 1:
+            continue
+        side = int(grew.nonzero())
+        other = 1 - side
+        gap = _gap_in_bins(support, y)[side]
+        torch.testing.assert_close(gap, torch.tensor(support.margin), rtol=1e-3, atol=1e-3)
+        checked["shrinking" if shrinking[other] else "still"] += 1
+    assert checked["shrinking"] > 0 and checked["still"] > 0  # both cases met

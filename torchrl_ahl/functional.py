@@ -41,12 +41,15 @@ __all__ = [
 # (the exact formula's limit is all of it: 2e-5 short at the default ratio 0.75).
 _FAR_SIGMAS = 8.0
 _SQRT2 = math.sqrt(2.0)
-# Standardised edges z = (l - y) / (sqrt(2) sigma) are clipped to +-_Z_MAX = 6 (8.5 sigmas):
-# beyond it the tail mass erfc(6) / 2 = 1e-17 is below float64 rounding next to the edge bin
-# of a target at most 8 sigmas out (z = 5.66), and it keeps every intermediate (erfc, exp(-z^2),
-# products with log-probabilities) far from float32 subnormals, which the CPU handles about 15
-# times slower.
-_Z_MAX = 6.0
+# Standardised edges z = (l - y) / (sqrt(2) sigma) are clipped to +-_Z_MAX = 11.66: 8.5 sigmas
+# beyond the nearest edge of a target at most 8 sigmas out (z = 5.66 there). The histogram is
+# normalised by Z, itself a tail when the target lies outside (erfc(5.66) / 2 = 1e-15), so what
+# matters is a bin's mass relative to that edge's tail: beyond the clip it is below
+# erfc(11.66) / erfc(5.66) = 1e-46, under float64 rounding. (A clip at 8.5 sigmas from the
+# target, as before, dropped up to 1.5% of the normalised mass of a target 8 sigmas out at
+# sigma_ratio 2.) In float32 the tails of the farthest edges underflow to 0 through at most one
+# subnormal per row, which the recipes flush.
+_Z_MAX = 6.0 + _FAR_SIGMAS / _SQRT2
 
 
 def bin_centres(edges: Tensor) -> Tensor:
@@ -114,8 +117,10 @@ def gaussian_bin_mass(z: Tensor) -> Tensor:
 
     ``z`` has shape ``(..., m + 1)``; the result ``(..., m)``. Each bin's mass is the difference
     of two Gaussian tails taken on the bin's own side of the mean (``erfc`` of ``|z|``, never
-    ``1 - erf``), so it keeps its relative precision far into the tails. Edges further than 6
-    from the mean (8.5 sigmas, where the tail is below 2e-17) are clipped to 6.
+    ``1 - erf``), so it keeps its relative precision far into the tails. Edges further than
+    11.66 from the mean (16.5 sigmas) are clipped there: 8.5 sigmas beyond the nearest edge of
+    a target at most 8 sigmas outside, where a bin's mass relative to that edge's tail (the
+    normaliser ``Z`` of such a target) is below 1e-46.
     """
     return _bin_mass_of_clamped(z.clamp(-_Z_MAX, _Z_MAX))
 

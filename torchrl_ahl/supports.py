@@ -431,8 +431,9 @@ class IntervalSupport(Support):
         return self.lower, self.upper
 
     @torch.no_grad()
-    def _set_interval(self, lower: Tensor, upper: Tensor, accept: Tensor) -> None:
-        self._set_centred(torch.lerp(lower, upper, 0.5), 0.5 * (upper - lower), accept)
+    def _set_interval(self, lower: Tensor, upper: Tensor, accept: Tensor) -> Tensor:
+        """:meth:`_set_centred` of ``[lower, upper]``; returns whether it fits the dtype."""
+        return self._set_centred(torch.lerp(lower, upper, 0.5), 0.5 * (upper - lower), accept)
 
     def _resolvable_half_width(self, centre: Tensor) -> Tensor:
         """The narrowest half-width whose bins the dtype resolves around ``centre`` (at 1e5 in
@@ -441,13 +442,24 @@ class IntervalSupport(Support):
         return (4.0 * self.num_bins * torch.finfo(centre.dtype).eps) * centre.abs()
 
     @torch.no_grad()
-    def _set_centred(self, centre: Tensor, half: Tensor, accept: Tensor) -> None:
+    def _set_centred(self, centre: Tensor, half: Tensor, accept: Tensor) -> Tensor:
         """The interval ``[centre - half, centre + half]``, where ``accept``; ``half`` at least
         ``_MIN_HALF_WIDTH`` and :meth:`_resolvable_half_width`, so that ``v_min < v_max`` with
-        distinct bin edges whatever the strategy produced."""
+        distinct bin edges whatever the strategy produced.
+
+        Returns whether the interval fits the dtype (its width finite). One that does not is
+        not taken: finite targets can still overflow a strategy's arithmetic (a batch mean of
+        1e20 squared in float32, a reward of 1e37 over ``1 - gamma``), and an accepted update
+        it stops counts in ``num_skipped_updates``, as a batch holding a NaN does. Strategies
+        commit the rest of their state only where ``accept`` and the returned value hold."""
         half = torch.maximum(half.clamp_min(_MIN_HALF_WIDTH), self._resolvable_half_width(centre))
-        self.lower.copy_(torch.where(accept, centre - half, self.lower))
-        self.upper.copy_(torch.where(accept, centre + half, self.upper))
+        lower, upper = centre - half, centre + half
+        fits = F._finite(upper - lower)
+        take = accept & fits
+        self.num_skipped_updates.add_(accept > fits)  # accept and not fits, in one op
+        self.lower.copy_(torch.where(take, lower, self.lower))
+        self.upper.copy_(torch.where(take, upper, self.upper))
+        return fits
 
     def extra_repr(self) -> str:
         return (
@@ -695,7 +707,7 @@ class AdaptiveSupport(IntervalSupport):
             half = half * torch.exp(step)
             if self.track_centre:
                 centre = torch.lerp(centre, target.mean(), self.centre_momentum)
-            self._set_centred(centre, half, accept)
+            accept = accept & self._set_centred(centre, half, accept)
             self.num_updates.add_(accept)
 
     def extra_repr(self) -> str:
@@ -800,14 +812,15 @@ class RewardRangeSupport(_RewardSupport):
     def _update_from_rewards(self, reward: Tensor, accept: Tensor) -> None:
         low = torch.minimum(self.reward_min, reward.min())
         high = torch.maximum(self.reward_max, reward.max())
+        fits = self._set_interval(
+            self._to_space(low / (1 - self.gamma)),
+            self._to_space(high / (1 - self.gamma)),
+            accept & (high > low),
+        )
+        # a reward whose interval overflows is not kept: it would block every later update
+        accept = accept & fits
         self.reward_min.copy_(torch.where(accept, low, self.reward_min))
         self.reward_max.copy_(torch.where(accept, high, self.reward_max))
-        seen = accept & (self.reward_max > self.reward_min)
-        self._set_interval(
-            self._to_space(self.reward_min / (1 - self.gamma)),
-            self._to_space(self.reward_max / (1 - self.gamma)),
-            seen,
-        )
 
 
 class NormalisedRewardSupport(_RewardSupport):
@@ -828,9 +841,10 @@ class NormalisedRewardSupport(_RewardSupport):
 
     def _update_from_rewards(self, reward: Tensor, accept: Tensor) -> None:
         scale = torch.maximum(self.reward_scale, reward.abs().max())
-        self.reward_scale.copy_(torch.where(accept, scale, self.reward_scale))
-        half = self._to_space(self.reward_scale / (1 - self.gamma))
-        self._set_interval(-half, half, accept & (self.reward_scale > 0))
+        half = self._to_space(scale / (1 - self.gamma))
+        fits = self._set_interval(-half, half, accept & (scale > 0))
+        # a reward whose interval overflows is not kept: it would block every later update
+        self.reward_scale.copy_(torch.where(accept & fits, scale, self.reward_scale))
 
 
 class RunningStatsSupport(IntervalSupport):
@@ -890,13 +904,13 @@ class RunningStatsSupport(IntervalSupport):
             var = torch.lerp(self.target_var, batch_var, weight) + weight * (1.0 - weight) * (
                 batch_mean - self.target_mean
             ).pow(2)
+            std = var.sqrt()
+            # moments that overflowed (a spread beyond 1.8e19 in float32 squares to inf) give
+            # no interval: the batch is skipped, and the statistics keep their last values
+            accept = accept & self._set_interval(mean - self.k * std, mean + self.k * std, accept)
             self.target_mean.copy_(torch.where(accept, mean, self.target_mean))
             self.target_var.copy_(torch.where(accept, var, self.target_var))
             self.initialised.logical_or_(accept)
-            std = self.target_var.sqrt()
-            self._set_interval(
-                self.target_mean - self.k * std, self.target_mean + self.k * std, accept
-            )
 
 
 class TwoSidedAdaptiveSupport(IntervalSupport):
@@ -1087,6 +1101,17 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
             rest = anchor + self.margin * new_width
             rate = torch.where(grow, self.grow_rate, torch.where(shrink, self.shrink_rate, 0.0))
             new_ends = torch.lerp(ends, rest.to(dtype), rate.to(dtype))
+            # an end that grows while the other shrinks rests against where the other end
+            # actually goes: it covers only shrink_rate of its way this update, so the joint
+            # solve (both at rest) would leave the bins wider than it assumed and the extreme
+            # short of its margin. With the other end's new position E fixed, the growing end
+            # e = extreme + margin (e + E) / m, i.e. e = (m extreme + margin E) / (m - margin)
+            # (the joint solve's own answer, up to rounding, when the other end stays put)
+            alone = grow & shrink.flip(0)
+            solo = (m * anchor + self.margin * new_ends.flip(0)) / (m - self.margin)
+            new_ends = torch.where(
+                alone, torch.lerp(ends, solo.to(dtype), rate.to(dtype)), new_ends
+            )
             # a growth only moves outwards, a shrink only inwards
             new_ends = torch.where(grow, torch.maximum(new_ends, ends), new_ends)
             new_ends = torch.where(shrink, torch.minimum(new_ends, ends), new_ends)
@@ -1111,7 +1136,7 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
                 patience = torch.where(first, self.current_patience, patience)
             shrunk = torch.where(shrink, ends - new_ends, torch.zeros_like(ends))
 
-            self._set_interval(-new_ends[0], new_ends[1], accept)
+            accept = accept & self._set_interval(-new_ends[0], new_ends[1], accept)
             self.calm_streak.copy_(torch.where(accept, streak, self.calm_streak))
             self.current_patience.copy_(torch.where(accept, patience, self.current_patience))
             self.shrinking.copy_(torch.where(accept, shrink, self.shrinking))
@@ -1306,7 +1331,7 @@ class DySELSupport(IntervalSupport):
             new_ends = F.symexp(F.symlog(ends) - self.lr * step[:2])
             multiplier = (self.multiplier - self.dual_lr * step[2]).clamp_min(0.0)
             accept = accept & F._all_finite(new_ends) & F._all_finite(multiplier)
-            self._set_interval(new_ends[0], new_ends[1], accept)
+            accept = accept & self._set_interval(new_ends[0], new_ends[1], accept)
             self.multiplier.copy_(torch.where(accept, multiplier, self.multiplier))
             self.exp_avg.copy_(torch.where(accept, exp_avg, self.exp_avg))
             self.exp_avg_sq.copy_(torch.where(accept, exp_avg_sq, self.exp_avg_sq))
