@@ -702,8 +702,9 @@ class AdaptiveSupport(IntervalSupport):
                     return
             grad = self._loss_grad(target, centre, half)
             # -lr times the clamped gradient: the step of log xi, a relative step of xi
+            # clamped: finite unless NaN, and a NaN half-width is refused (and counted) by
+            # _set_centred's check like any interval that does not fit the dtype
             step = grad.clamp(-self.max_grad, self.max_grad) * -self.lr
-            accept = accept & (step == step)  # clamped: finite unless NaN
             half = half * torch.exp(step)
             if self.track_centre:
                 centre = torch.lerp(centre, target.mean(), self.centre_momentum)
@@ -1330,7 +1331,8 @@ class DySELSupport(IntervalSupport):
             step = (exp_avg / (1 - b1**t)) / ((exp_avg_sq / (1 - b2**t)).sqrt() + self.adam_eps)
             new_ends = F.symexp(F.symlog(ends) - self.lr * step[:2])
             multiplier = (self.multiplier - self.dual_lr * step[2]).clamp_min(0.0)
-            accept = accept & F._all_finite(new_ends) & F._all_finite(multiplier)
+            # non-finite ends are _set_interval's to refuse (and count), as for every strategy
+            accept = accept & F._all_finite(multiplier)
             accept = accept & self._set_interval(new_ends[0], new_ends[1], accept)
             self.multiplier.copy_(torch.where(accept, multiplier, self.multiplier))
             self.exp_avg.copy_(torch.where(accept, exp_avg, self.exp_avg))
