@@ -16,7 +16,7 @@ from torchrl.modules import (
 )
 from torchrl.objectives import DistributionalDQNLoss, DQNLoss, SACLoss, TD3Loss
 
-from torchrl_ahl import DIAGNOSTIC_KEYS, TARGET_KEYS
+from torchrl_ahl import DIAGNOSTIC_KEYS, TARGET_KEYS, baselines
 from torchrl_ahl.baselines import C51DQNLoss, MSEDQNLoss, MSESACLoss, MSETD3Loss
 
 B, OBS, ACT, N_ACTIONS, ATOMS = 16, 5, 3, 4, 51
@@ -319,7 +319,7 @@ BASELINES = {
 
 
 @pytest.mark.parametrize("name", sorted(BASELINES))
-def test_baselines_report_the_target_range_of_the_positions_the_loss_mask_keeps(name):
+def test_baselines_report_the_target_range_of_the_positions_the_loss_mask_keeps(name, monkeypatch):
     # as for the categorical losses: what a masked position holds changes neither the loss
     # nor any diagnostic, and the range is that of the valid positions' targets
     make, discrete = BASELINES[name]
@@ -341,11 +341,24 @@ def test_baselines_report_the_target_range_of_the_positions_the_loss_mask_keeps(
     for out in outs[1:]:
         for key in keys:
             assert torch.equal(out[key], outs[0][key]), key
+    # an independent truth: the per-position targets the same loss computes on the same batch
+    # without any mask (caught on their way into the diagnostics; same seed, same sampled
+    # actions), reduced over the valid positions by hand
+    seen = []
+    summarise = baselines.summarise_diagnostics
+    monkeypatch.setattr(
+        baselines,
+        "summarise_diagnostics",
+        lambda values, per_target, target, *args, **kwargs: (
+            seen.append(target.detach().reshape(-1).clone())
+            or summarise(values, per_target, target, *args, **kwargs)
+        ),
+    )
     torch.manual_seed(1)
-    reduced = make()
-    reduced.reduction = "none"
-    per_position = reduced(data.clone().set(("collector", "mask"), valid.unsqueeze(-1)))
-    assert outs[0]["target_max"] == per_position["target_max"][valid].max()
+    make()(data.clone())
+    (targets,) = seen
+    assert outs[0]["target_max"] == targets[valid].max()
+    assert outs[0]["target_min"] == targets[valid].min()
 
 
 def test_mse_dqn_reduction_none_keeps_the_batch_shape():

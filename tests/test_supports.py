@@ -474,7 +474,27 @@ OVERFLOWS = {
         None,
     ),
     "two_sided": (lambda: TwoSidedAdaptiveSupport(-1.0, 1.0, 51), [-2e38, 2e38], None),
+    # symlog: the interval itself is small (symlog(3e38) = 88.6), but it must stay where its
+    # ends still decode, symexp(v) finite: |v| <= log(float32 max) = 88.72
+    "two_sided_symlog": (
+        lambda: TwoSidedAdaptiveSupport(-1.0, 1.0, 51, symlog=True),
+        [-3e38, 3e38],
+        None,
+    ),
+    "adaptive_symlog": (
+        lambda: AdaptiveSupport(80.0, 88.0, 51, lr=1.0, targets="all", symlog=True),
+        [3e38],
+        None,
+    ),
 }
+
+
+def test_a_symlog_interval_must_decode_to_finite_values():
+    # ends beyond log(float32 max) = 88.72 in symlog space decode to inf: refused at once
+    with pytest.raises(ValueError, match=r"v_min=-100.0 and v_max=100.0 .*symlog.*88\.72"):
+        FixedSupport(-100.0, 100.0, 51, symlog=True)
+    support = FixedSupport(-88.0, 88.0, 51, symlog=True)
+    assert torch.isfinite(support.decode(torch.eye(51) * 100.0)).all()
 
 
 @pytest.mark.parametrize("name", sorted(OVERFLOWS))

@@ -112,8 +112,8 @@ def test_two_sided_first_batch_only_once_and_only_when_accepted():
 
 
 def test_two_sided_grows_to_cover_within_300_updates():
-    """From [-1, 1], targets uniform in [-500, 300]: 99% of fresh targets covered within 300
-    updates, and it stays so."""
+    """From [-1, 1], targets uniform in [-500, 300]: 99% of fresh targets covered after the
+    first update, and still so after 300."""
     support = TwoSidedAdaptiveSupport(-1.0, 1.0, 51)
     draw = _uniform(-500.0, 300.0)
     first = None
@@ -121,10 +121,9 @@ def test_two_sided_grows_to_cover_within_300_updates():
         support.update(draw())
         if first is None and _coverage(support, draw) >= 0.99:
             first = step
-    assert first is not None and first <= 300
-    assert _coverage(support, draw) >= 0.99
-    # it does so because the step is the distance: one update suffices here
+    # the step is the distance to the extreme (plus the margin): one update suffices here
     assert first == 1
+    assert _coverage(support, draw) >= 0.99
 
 
 def test_two_sided_growth_is_not_rate_limited():
@@ -160,6 +159,42 @@ def test_two_sided_waits_patience_before_shrinking():
     assert (support.v_min.item(), support.v_max.item()) == (-1000.0, 1000.0)
     support.update(draw())
     assert support.v_max.item() < 1000.0 and support.v_min.item() > -1000.0
+
+
+def test_two_sided_backs_off_after_a_regretted_shrink():
+    """A growth within ``patience`` updates of a shrink doubles that end's patience (the next
+    shrink waits twice as long), a growth later than that does not, and the doubling stops at
+    ``2^10`` times the given patience. Hand-built batches: ``narrow`` (+-1) is calm at both ends
+    of a +-10 interval, ``wide`` (+-9.5) grows a shrunk interval back."""
+    narrow, wide = torch.linspace(-1.0, 1.0, 64), torch.linspace(-9.5, 9.5, 64)
+
+    def calm_batches_until_shrink(support, limit):
+        before = support.num_shrink_steps.clone()
+        for n in range(1, limit + 1):
+            support.update(narrow)
+            if (support.num_shrink_steps > before).any():
+                assert (support.num_shrink_steps == before + 1).all()  # both ends, at once
+                return n
+        return None
+
+    support = TwoSidedAdaptiveSupport(-10.0, 10.0, 51, patience=4, shrink_rate=1.0)
+    assert calm_batches_until_shrink(support, 10) == 4
+    support.update(wide)  # the very next update grows both ends back: a regret
+    assert support.current_patience.tolist() == [8, 8]
+    assert calm_batches_until_shrink(support, 20) == 8
+    for _ in range(8):  # at rest now: narrow is neither calm nor growing, time passes
+        support.update(narrow)
+    support.update(wide)  # a growth 9 updates after the shrink: patience 8 was kept
+    assert support.num_grow_steps.tolist() == [2, 2]
+    assert support.current_patience.tolist() == [8, 8]
+
+    capped = TwoSidedAdaptiveSupport(-10.0, 10.0, 51, patience=1, shrink_rate=1.0)
+    seen = []
+    for _ in range(12):
+        assert calm_batches_until_shrink(capped, 2**11) == capped.current_patience[0].item()
+        capped.update(wide)
+        seen.append(capped.current_patience[1].item())
+    assert seen == [2**k for k in range(1, 11)] + [2**10, 2**10]
 
 
 def test_adaptive_support_cannot_shrink():

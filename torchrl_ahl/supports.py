@@ -418,6 +418,14 @@ class IntervalSupport(Support):
         super().__init__(num_bins, sigma_ratio, encoding=encoding, symlog=symlog)
         self.register_buffer("lower", torch.tensor(v_min))
         self.register_buffer("upper", torch.tensor(v_max))
+        if not self._decodable(self.lower, self.upper):
+            limit = math.log(torch.finfo(self.lower.dtype).max)
+            raise ValueError(
+                f"v_min={v_min} and v_max={v_max} are in symlog space (symlog=True), where "
+                f"ends beyond +-{limit:.4g} decode (symexp) to values that overflow "
+                f"{self.lower.dtype}, the default dtype the interval is stored in: give the "
+                "ends in symlog units (symlog(1e6) = 13.8)"
+            )
         # the resolution every update keeps (_set_centred) holds for the given interval too
         floor = self._resolvable_half_width(torch.lerp(self.lower, self.upper, 0.5))
         if not 0.5 * (self.upper - self.lower) >= floor:
@@ -435,6 +443,13 @@ class IntervalSupport(Support):
         """:meth:`_set_centred` of ``[lower, upper]``; returns whether it fits the dtype."""
         return self._set_centred(torch.lerp(lower, upper, 0.5), 0.5 * (upper - lower), accept)
 
+    def _decodable(self, lower: Tensor, upper: Tensor) -> Tensor:
+        """Whether ``[lower, upper]`` (in the support's space) maps back to finite values: always
+        for a linear support; with ``symlog``, ``symexp`` of both ends must not overflow."""
+        if not self.symlog:
+            return torch.ones((), dtype=torch.bool, device=lower.device)
+        return F._all_finite(F.symexp(torch.stack([lower, upper])))
+
     def _resolvable_half_width(self, centre: Tensor) -> Tensor:
         """The narrowest half-width whose bins the dtype resolves around ``centre`` (at 1e5 in
         float32 a half-width of 1e-3 rounds to ``v_min == v_max``): each bin at least 4 ulps of
@@ -447,14 +462,18 @@ class IntervalSupport(Support):
         ``_MIN_HALF_WIDTH`` and :meth:`_resolvable_half_width`, so that ``v_min < v_max`` with
         distinct bin edges whatever the strategy produced.
 
-        Returns whether the interval fits the dtype (its width finite). One that does not is
-        not taken: finite targets can still overflow a strategy's arithmetic (a batch mean of
-        1e20 squared in float32, a reward of 1e37 over ``1 - gamma``), and an accepted update
-        it stops counts in ``num_skipped_updates``, as a batch holding a NaN does. Strategies
-        commit the rest of their state only where ``accept`` and the returned value hold."""
+        Returns whether the interval fits the dtype: its width finite and, with ``symlog``, the
+        values its ends decode to (``symexp``) too. One that does not is not taken: finite
+        targets can still overflow a strategy's arithmetic (a batch mean of 1e20 squared in
+        float32, a reward of 1e37 over ``1 - gamma``, a symlog interval grown past 88.7 in
+        float32), and an accepted update it stops counts in ``num_skipped_updates``, as a batch
+        holding a NaN does. Strategies commit the rest of their state only where ``accept`` and
+        the returned value hold."""
         half = torch.maximum(half.clamp_min(_MIN_HALF_WIDTH), self._resolvable_half_width(centre))
         lower, upper = centre - half, centre + half
         fits = F._finite(upper - lower)
+        if self.symlog:  # a symlog interval must also decode to finite values
+            fits = fits & self._decodable(lower, upper)
         take = accept & fits
         self.num_skipped_updates.add_(accept > fits)  # accept and not fits, in one op
         self.lower.copy_(torch.where(take, lower, self.lower))
