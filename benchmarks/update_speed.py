@@ -26,9 +26,12 @@ any encoding, decoding or support).
 from __future__ import annotations
 
 import argparse
+import functools
+import operator
 import random
 import statistics
 import time
+from collections.abc import Callable
 
 import torch
 from bench_cli import at_least
@@ -114,7 +117,8 @@ def _critic(method: str, bins: int, support):
     return CategoricalQValueCritic(net, support)
 
 
-def make_sac(method: str, bins: int):
+def sac_parts(method: str, bins: int) -> tuple:
+    """SAC's loss, optimizer, target updater and batch maker for ``method``."""
     spec = Bounded(-1.0, 1.0, (ACT,))
     body = MLP(
         in_features=OBS, out_features=2 * ACT, num_cells=[256, 256], activation_class=torch.nn.ReLU
@@ -138,18 +142,11 @@ def make_sac(method: str, bins: int):
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
     optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
-
-    def step(batch):
-        out = loss(batch)
-        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-        optim.step()
-        optim.zero_grad(set_to_none=True)
-        updater.step()
-
-    return step, lambda: _continuous_batch(256)
+    return loss, optim, updater, lambda: _continuous_batch(256)
 
 
-def make_td3(method: str, bins: int):
+def td3_parts(method: str, bins: int) -> tuple:
+    """TD3's loss, optimizer, target updater and batch maker for ``method``."""
     spec = Bounded(-1.0, 1.0, (ACT,))
     actor = Actor(
         torch.nn.Sequential(
@@ -172,15 +169,7 @@ def make_td3(method: str, bins: int):
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
     optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
-
-    def step(batch):
-        out = loss(batch)
-        (out["loss_actor"] + out["loss_qvalue"]).backward()
-        optim.step()
-        optim.zero_grad(set_to_none=True)
-        updater.step()
-
-    return step, lambda: _continuous_batch(256)
+    return loss, optim, updater, lambda: _continuous_batch(256)
 
 
 def nature_cnn(out_features: int) -> torch.nn.Module:
@@ -202,7 +191,8 @@ def nature_cnn(out_features: int) -> torch.nn.Module:
     )
 
 
-def make_dqn(method: str, bins: int):
+def dqn_parts(method: str, bins: int) -> tuple:
+    """DQN's loss, optimizer, target updater and batch maker for ``method``."""
     actions = 6
     spec = OneHot(actions)
     if method in SCALAR:
@@ -240,9 +230,25 @@ def make_dqn(method: str, bins: int):
             [32],
         )
 
+    return loss, optim, updater, batch_fn
+
+
+def loss_terms(out: TensorDict) -> torch.Tensor:
+    """The sum of a loss output's ``loss*`` entries (SAC: actor, critic and alpha; TD3: actor
+    and critic; DQN: the one loss), added left to right."""
+    return functools.reduce(operator.add, [out[k] for k in out.keys() if k.startswith("loss")])
+
+
+ALGOS = {"sac": sac_parts, "td3": td3_parts, "dqn": dqn_parts}
+
+
+def make_update(name: str, method: str, bins: int) -> tuple[Callable, Callable]:
+    """The full update of ``name`` with ``method`` (loss, backward, optimizer step, target
+    update) and its batch maker."""
+    loss, optim, updater, batch_fn = ALGOS[name](method, bins)
+
     def step(batch):
-        out = loss(batch)
-        out["loss"].backward()
+        loss_terms(loss(batch)).backward()
         optim.step()
         optim.zero_grad(set_to_none=True)
         updater.step()
@@ -250,7 +256,6 @@ def make_dqn(method: str, bins: int):
     return step, batch_fn
 
 
-ALGOS = {"sac": make_sac, "td3": make_td3, "dqn": make_dqn}
 METHODS = ("mse", "mse_bins", "hl_gauss", "ahl_gauss", "ahl_pm1", "two_sided", "dysel")
 
 
@@ -283,7 +288,7 @@ def time_algo(
     the recipes' ``compile.enabled``), and compiled during the warm-up, before any timing."""
     now = CLOCKS[clock]
     torch.manual_seed(0)
-    runners = {m: ALGOS[name](m, bins) for m in methods}
+    runners = {m: make_update(name, m, bins) for m in methods}
     if compile:
         runners = {m: (compile_with_warmup(s, warmup=1), fn) for m, (s, fn) in runners.items()}
     batches = {m: [fn() for _ in range(4)] for m, (_, fn) in runners.items()}
