@@ -59,8 +59,54 @@ def find_runs(roots: list[Path]) -> dict[tuple[str, str, str], list[Path]]:
     return groups
 
 
+def _info(run: Path) -> dict:
+    return json.loads((run / "run.json").read_text())
+
+
+def total_frames(info: dict) -> int | None:
+    """The frames a run was launched for: ``collector.total_frames`` in its config or, in runs
+    that predate that key, its preset's ``env.budget.<preset>.total_frames``."""
+    config = info.get("config", {})
+    total = config.get("collector", {}).get("total_frames")
+    if total is None:
+        total = config.get("env", {}).get("budget", {}).get(info.get("preset"), {})
+        total = total.get("total_frames") if isinstance(total, dict) else None
+    return None if total is None else int(total)
+
+
+def final_frame(run: Path) -> int | None:
+    """The frame of a run's last logged evaluation (``None`` if it logged none)."""
+    path = run / "logs" / "scalars" / "eval" / "return.csv"
+    if not path.is_file():
+        return None
+    rows = [line for line in path.read_text().splitlines() if line.strip()]
+    return int(float(rows[-1].split(",")[0])) if rows else None
+
+
+def complete(
+    groups: dict[tuple[str, str, str], list[Path]],
+) -> tuple[dict[tuple[str, str, str], list[Path]], list[Path]]:
+    """The runs whose last evaluation is at their total frames (they finished), and the others
+    (killed, still running, or of unknown length): a run cut short would otherwise enter the
+    tables with an early return as its "final" one."""
+    done: dict[tuple[str, str, str], list[Path]] = defaultdict(list)
+    unfinished = []
+    for key, runs in groups.items():
+        for run in runs:
+            total, last = total_frames(_info(run)), final_frame(run)
+            if total is not None and last is not None and last >= total:
+                done[key].append(run)
+            else:
+                unfinished.append(run)
+    return dict(done), unfinished
+
+
 def bootstrap_ci(values: np.ndarray, rng: np.random.Generator, stat=np.mean) -> tuple[float, float]:
-    """95% percentile bootstrap interval of ``stat`` over the first axis (seeds)."""
+    """Nominal 95% percentile bootstrap interval of ``stat`` over the first axis (seeds).
+
+    With few seeds a percentile bootstrap covers less than its nominal level (on normal data
+    about 76% at 3 seeds and 83% at 5): read it as a description of the seeds' spread, not as
+    a 95% confidence interval."""
     if len(values) < 2:
         return float(stat(values, axis=0)), float(stat(values, axis=0))
     idx = rng.integers(0, len(values), size=(BOOTSTRAP_SAMPLES, len(values)))
@@ -69,7 +115,8 @@ def bootstrap_ci(values: np.ndarray, rng: np.random.Generator, stat=np.mean) -> 
 
 
 def iqm(values: np.ndarray, axis: int = 0) -> np.ndarray:
-    """Interquartile mean: the mean of the middle 50% of the values."""
+    """Interquartile mean: the mean of the middle 50% of the values (``trim_mean`` with 25% cut
+    at each end, whole values only: with fewer than 4 values nothing is cut, the mean)."""
     return trim_mean(values, 0.25, axis=axis)
 
 
@@ -206,6 +253,9 @@ def make_report(
     groups = find_runs(roots) if groups is None else groups
     if not groups:
         raise SystemExit(f"no runs (directories with run.json) under {', '.join(map(str, roots))}")
+    groups, unfinished = complete(groups)
+    if not groups:
+        raise SystemExit(f"no finished run among the {len(unfinished)} found")
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     tasks = _tasks(groups)
@@ -224,7 +274,13 @@ def make_report(
         log=True,
     ):
         written.append(out / "projection_error.png")
-    (out / "results.md").write_text(final_table(tasks, rng, seed if stable_rows else None))
+    table = final_table(tasks, rng, seed if stable_rows else None)
+    if unfinished:
+        table += (
+            f"\nLeft out, not finished ({len(unfinished)}: last evaluation before the run's "
+            "total frames): " + ", ".join(str(r) for r in unfinished) + "\n"
+        )
+    (out / "results.md").write_text(table)
     written.append(out / "results.md")
     return written
 

@@ -10,7 +10,8 @@ DQN CartPole and SAC Pendulum) hold one directory per run with its ``run.json`` 
 normalised scores with 95% stratified bootstrap intervals (seeds resampled within each task),
 performance profiles, and the probability of improvement. Scores are normalised as in part one
 (:func:`analysis.study_report.normalised_scores`: D4RL's random and expert returns on MuJoCo,
-otherwise the untrained policies' mean return and the task's best final return).
+otherwise the mean first evaluation, an early policy after ``eval_every`` frames rather than
+the untrained one, and the task's best final return).
 
 Under ``--out/figures/study2/<question>/`` this writes :mod:`analysis.report`'s learning curves
 with bands, interval and projection-error plots and per-task table, and the profiles; with
@@ -20,7 +21,6 @@ with bands, interval and projection-error plots and per-task table, and the prof
 from __future__ import annotations
 
 import argparse
-import json
 from collections import defaultdict
 from pathlib import Path
 
@@ -32,7 +32,16 @@ import numpy as np  # noqa: E402
 from rliable import library as rly  # noqa: E402
 from rliable import metrics  # noqa: E402
 
-from analysis.report import _figure, _finish_panel, _save, curves, find_runs, make_report  # noqa: E402
+from analysis.report import (  # noqa: E402
+    _figure,
+    _finish_panel,
+    _info,
+    _save,
+    complete,
+    curves,
+    find_runs,
+    make_report,
+)
 from analysis.study_report import _fmt, _split_tag, fill_blocks, normalised_scores  # noqa: E402
 
 REPS = 2000  # bootstrap resamples (--reps)
@@ -56,31 +65,6 @@ BLOCKS = (
 
 
 Groups = dict[tuple[str, str, str], list[Path]]
-
-
-def _info(run: Path) -> dict:
-    return json.loads((run / "run.json").read_text())
-
-
-def _final_frame(run: Path) -> int | None:
-    path = run / "logs" / "scalars" / "eval" / "return.csv"
-    if not path.is_file():
-        return None
-    rows = [line for line in path.read_text().splitlines() if line.strip()]
-    return int(float(rows[-1].split(",")[0])) if rows else None
-
-
-def complete(groups: Groups) -> tuple[Groups, list[Path]]:
-    """The runs that reached their ``collector.total_frames``, and the others."""
-    done: Groups = defaultdict(list)
-    unfinished = []
-    for key, runs in groups.items():
-        for run in runs:
-            total = int(_info(run)["config"]["collector"]["total_frames"])
-            last = _final_frame(run)
-            (done[key].append(run) if last is not None and last >= total else
-             unfinished.append(run))
-    return dict(done), unfinished
 
 
 def score_matrices(groups: Groups) -> dict[str, dict[str, np.ndarray]]:
@@ -397,7 +381,8 @@ def main() -> None:
         plot_inside(moving, figures / "q4" / "inside_fraction.png")
         named["q5_dynamics"] = dynamics_table(moving)
     named["runs"] = (
-        f"{counted} complete runs; {len(unfinished)} unfinished (not scored)"
+        f"{counted} complete runs; {len(unfinished)} unfinished (not scored) among the runs "
+        "exported here (runs still in study2/ are not)"
         + "".join(f"\n- `{p.relative_to(args.logs)}`" for p in sorted(unfinished)) + "\n"
     )
     (figures).mkdir(parents=True, exist_ok=True)

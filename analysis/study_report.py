@@ -12,9 +12,14 @@ projection-error plots, per-task table), and into ``--out/figures/tables.md`` th
 - Q1, Q2: a normalised score per run. MuJoCo tasks use the D4RL normalisation (Fu et al. 2020,
   "D4RL": ``(R - R_random) / (R_expert - R_random)`` with their reference returns); other
   tasks ``(R - R_0) / (R_top - R_0)`` with ``R_0`` the mean first evaluation of the task over
-  all its runs (the untrained policies) and ``R_top`` the best final return of any run on the
-  task (0: no learning, 1: the best run here); a run whose final evaluation is not finite (it
-  diverged) scores 0, and ``R_0`` and ``R_top`` are taken over finite returns. Per method the
+  all its runs and ``R_top`` the best final return of any run on the task (0: the first
+  evaluations' level, 1: the best run here). The first evaluation comes after ``eval_every``
+  frames (3,000 on CartPole, 4,000 or 10,000 on MinAtar), after the first hundreds of updates:
+  ``R_0`` is an early policy, not the untrained one, and depends on the methods of the
+  question. A run whose final evaluation is not finite (it diverged) scores 0, ``R_0`` and
+  ``R_top`` are taken over finite returns, and a task where no run ends above ``R_0`` is
+  refused (its scale would be zero or negative). Unfinished runs (last evaluation before their
+  total frames) are left out and listed. Per method the
   IQM and mean over all tasks and
   seeds, with 95% bootstrap intervals that resample seeds within each task (Agarwal et al.
   2021);
@@ -47,6 +52,7 @@ from analysis.report import (  # noqa: E402
     _finish_panel,
     _save,
     bootstrap_ci,
+    complete,
     curves,
     find_runs,
     iqm,
@@ -115,7 +121,15 @@ def normalised_scores(groups) -> dict[str, dict[str, np.ndarray]]:
             r0 = float(np.mean([f for f in firsts if f is not None and np.isfinite(f)]))
             top = max((float(v[np.isfinite(v)].max()) for v in finals.values()
                        if np.isfinite(v).any()), default=r0)
-        scale = top - r0 if abs(top - r0) > 1e-8 else 1.0
+        if not top - r0 > 1e-8 * max(1.0, abs(r0)):
+            # no run ended above the first evaluations: (R - R_0) / (R_top - R_0) would divide
+            # by zero or flip its sign (worse runs scoring higher)
+            raise ValueError(
+                f"{task}: no run's final return ({top:.4g} at best) exceeds R_0 = {r0:.4g}, the "
+                "mean first evaluation, so the normalised score is undefined: leave the task "
+                "out of the aggregate or give it a reference score (D4RL_REFERENCE)"
+            )
+        scale = top - r0
         for m, v in finals.items():
             # a diverged run (a non-finite final return) scores as no learning at all
             out[m][task] = np.where(np.isfinite(v), (v - r0) / scale, 0.0)
@@ -191,7 +205,7 @@ def ahl_cells(roots: dict[str, Path]) -> dict[tuple[str, str, str], list[Path]]:
     return {
         (algo, env, label + CELL_SUFFIX.get(q, "")): runs
         for q, root in roots.items()
-        for (algo, env, label), runs in find_runs([root]).items()
+        for (algo, env, label), runs in complete(find_runs([root]))[0].items()
         if label.startswith("ahl_gauss")
     }
 
@@ -298,7 +312,7 @@ def main() -> None:
         per_task = (figures / q / "results.md").read_text()
         named[f"{q}_tasks"] = per_task
         tables.append(f"## {title}\n\nFinal evaluation return per task:\n\n{per_task}")
-        groups = find_runs([root])
+        groups, _ = complete(find_runs([root]))  # make_report lists the unfinished ones
         if q == "q3":
             plot_by_scale(groups, figures / q / "returns_by_scale.png", rng)
             named["q3_scales"] = reward_scale_table(groups, rng)

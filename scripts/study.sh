@@ -3,6 +3,7 @@
 #
 #   bash scripts/study.sh [q1|q2|q2_long|q3|export|report|all ...]     (default: all)
 #
+# AHL-Gaussian here is AdaptiveSupport with targets="outside" (see AHL_OUTSIDE below).
 # q1: SAC on HalfCheetah-v5 and Hopper-v5, AHL-Gaussian and HL-Gauss started at [-1, 1],
 #     [-10, 10] and [-1000, 1000], MSE and target-scaled (method 1); 5 seeds.
 # q2: DQN on MinAtar Breakout and SpaceInvaders: MSE, C51, HL-Gauss [-10, 10], AHL-Gaussian,
@@ -26,6 +27,9 @@ PY=.venv/bin/python
 export OMP_NUM_THREADS=1 RL_WARNINGS=${RL_WARNINGS:-False}
 JOBS=${STUDY_JOBS:-2}
 COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)
+# part one measured AdaptiveSupport with targets="outside" (its default then; the recipe's
+# ahl_gauss is now the paper's targets="all"): pinned, so that a rerun runs what was measured
+AHL_OUTSIDE="loss=ahl_gauss loss.support.targets=outside"
 
 q1() {
   local budget=(
@@ -37,19 +41,25 @@ q1() {
     optim.updates_per_batch=25 hydra.sweep.dir=study/q1
   )
   for half in 1 10 1000; do
-    $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" "loss=ahl_gauss,hl_gauss" \
+    # shellcheck disable=SC2086  # AHL's two overrides
+    $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" $AHL_OUTSIDE \
+      "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
+    $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=hl_gauss \
       "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
   done
   $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" "loss=mse,target_scaled"
 }
 
 minatar() {  # sweep dir, games, seeds, frames, epsilon decay frames, log, eval, checkpoint every
-  $PY -m recipes.dqn "${COMMON[@]}" env=minatar "env.name=$2" \
-    "loss=mse,c51,hl_gauss,ahl_gauss,target_scaled" "seed=$3" \
-    "env.budget.cpu.total_frames=$4" env.budget.cpu.init_random_frames=2000 \
-    "env.budget.cpu.eps_decay_frames=$5" "env.budget.cpu.buffer_size=$4" \
-    "env.budget.cpu.log_every=$6" "env.budget.cpu.eval_every=$7" \
-    "env.budget.cpu.checkpoint_every=$8" "hydra.sweep.dir=$1"
+  local losses
+  for losses in "loss=mse,c51,hl_gauss,target_scaled" "$AHL_OUTSIDE"; do
+    # shellcheck disable=SC2086  # $losses: the loss sweep, or AHL's two overrides
+    $PY -m recipes.dqn "${COMMON[@]}" env=minatar "env.name=$2" $losses "seed=$3" \
+      "env.budget.cpu.total_frames=$4" env.budget.cpu.init_random_frames=2000 \
+      "env.budget.cpu.eps_decay_frames=$5" "env.budget.cpu.buffer_size=$4" \
+      "env.budget.cpu.log_every=$6" "env.budget.cpu.eval_every=$7" \
+      "env.budget.cpu.checkpoint_every=$8" "hydra.sweep.dir=$1"
+  done
 }
 
 q2() {
@@ -62,11 +72,15 @@ q2_long() {
 }
 
 q3() {
+  local scale losses
   for scale in 1 100 0.01; do
-    $PY -m recipes.dqn "${COMMON[@]}" env=cartpole "env.reward_scale=$scale" "tag=_x$scale" \
-      "loss=mse,hl_gauss,ahl_gauss,target_scaled" "seed=${Q3_SEEDS:-0,1,2,3,4}" \
-      env.budget.cpu.total_frames=12000 env.budget.cpu.eval_every=3000 \
-      env.budget.cpu.checkpoint_every=6000 hydra.sweep.dir=study/q3
+    for losses in "loss=mse,hl_gauss,target_scaled" "$AHL_OUTSIDE"; do
+      # shellcheck disable=SC2086  # $losses: the loss sweep, or AHL's two overrides
+      $PY -m recipes.dqn "${COMMON[@]}" env=cartpole "env.reward_scale=$scale" "tag=_x$scale" \
+        $losses "seed=${Q3_SEEDS:-0,1,2,3,4}" \
+        env.budget.cpu.total_frames=12000 env.budget.cpu.eval_every=3000 \
+        env.budget.cpu.checkpoint_every=6000 hydra.sweep.dir=study/q3
+    done
   done
 }
 

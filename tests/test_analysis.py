@@ -13,15 +13,20 @@ from analysis import report, study_report
 
 
 def _fake_run(root: Path, loss: str, seed: int, returns: list[float], v_max: list[float],
-              env: str = "Toy-v0", info: dict | None = None):
+              env: str = "Toy-v0", info: dict | None = None, total: int | None = None):
+    """A finished run (evaluated every 1,000 frames up to its total), or, with a ``total``
+    beyond its last evaluation, one cut short."""
     run = root / env / f"{loss}{(info or {}).get('label', '')}" / f"seed{seed}"
     (run / "logs" / "scalars" / "eval").mkdir(parents=True)
     (run / "logs" / "scalars" / "train").mkdir(parents=True)
+    steps = [1000 * (i + 1) for i in range(len(returns))]
+    info = dict(info or {})
+    config = {"collector": {"total_frames": steps[-1] if total is None else total},
+              **info.pop("config", {})}
     (run / "run.json").write_text(
         json.dumps({"algo": "sac", "env": env, "loss": loss, "seed": seed, "preset": "cpu",
-                    **(info or {})})
+                    "config": config, **info})
     )
-    steps = [1000 * (i + 1) for i in range(len(returns))]
     (run / "logs" / "scalars" / "eval" / "return.csv").write_text(
         "".join(f"{s},{r}\n" for s, r in zip(steps, returns, strict=True))
     )
@@ -94,6 +99,38 @@ def test_study_aggregates_hand_worked(tmp_path):
     # m2: 0.25, 0.25, 1, 1 -> IQM (middle two) 0.625; m1 without Hopper: 0.5, 1, 0, 0
     assert "| m2 | 4 | 0.62 [" in table  # 0.625 printed with two decimals
     assert "| m1 | 6 |" in table
+
+
+def test_report_leaves_out_unfinished_runs_and_lists_them(tmp_path):
+    # three seeds finished at 3,000 frames; a fourth killed at 2,000 of its 3,000 would enter
+    # the table with its 2,000-frame return as a "final" one
+    for seed in range(3):
+        _fake_run(tmp_path / "runs", "mse", seed, [0.0, 5.0, 10.0], [0.0] * 3)
+    _fake_run(tmp_path / "runs", "mse", 3, [0.0, 100.0], [0.0] * 2, total=3000)
+    report.make_report([tmp_path / "runs"], tmp_path / "out")
+    table = (tmp_path / "out" / "results.md").read_text()
+    assert "| sac | Toy-v0 | mse | 3 | 10.0 [10.0, 10.0] | 10.0 |" in table
+    assert "Left out, not finished (1" in table and "seed3" in table
+
+
+def test_a_run_without_collector_total_frames_reads_its_preset_budget():
+    # the first study's run.json predates collector.total_frames: its preset's budget says
+    info = {"preset": "cpu", "config": {"collector": {"frames_per_batch": 50},
+                                        "env": {"budget": {"cpu": {"total_frames": 10000},
+                                                           "paper": {"total_frames": 5000000}}}}}
+    assert report.total_frames(info) == 10000
+    assert report.total_frames({"config": {"collector": {"total_frames": 7}}}) == 7
+    assert report.total_frames({"config": {}}) is None
+
+
+def test_normalised_scores_refuse_a_task_where_no_run_ends_above_r0(tmp_path):
+    # first evaluations 100, finals 50 and 10: R_top - R_0 < 0 would score the worse run higher
+    for seed in range(3):
+        _fake_run(tmp_path, "a", seed, [100.0, 50.0], [1.0, 1.0], env="A")
+        _fake_run(tmp_path, "b", seed, [100.0, 10.0], [1.0, 1.0], env="A")
+    with pytest.raises(ValueError, match=r"sac/A: no run's final return \(50 at best\) exceeds "
+                                         r"R_0 = 100"):
+        study_report.normalised_scores(report.find_runs([tmp_path]))
 
 
 def test_study_report_fills_the_results_page_blocks():
