@@ -30,6 +30,8 @@ class Checkpointer:
 
     def __init__(self, run_dir: Path, keep: int = 2) -> None:
         self.dir = run_dir / "checkpoints"
+        if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
+            raise ValueError(f"checkpoint.keep={keep} must be an integer >= 1")
         self.keep = keep
 
     def latest(self) -> Path | None:

@@ -41,8 +41,8 @@ def check_config(cfg: DictConfig, algo: str) -> None:
     """Reject a combination that makes no sense before any environment starts.
 
     Raises:
-        ValueError: naming the offending argument (``algo``, ``loss``, ``env``, ``preset``) and
-            its accepted values.
+        ValueError: naming the offending argument (``algo``, ``loss``, ``env``, ``preset``, the
+            collector's and the schedules' settings) and its accepted values.
     """
     if algo not in LOSSES:
         raise ValueError(f"algo={algo} is unknown; valid choices: {', '.join(LOSSES)}")
@@ -61,7 +61,61 @@ def check_config(cfg: DictConfig, algo: str) -> None:
     if cfg.preset not in PRESETS:
         raise ValueError(f"preset={cfg.preset} is unknown; valid choices: {', '.join(PRESETS)}")
     check_collector(cfg)
+    check_schedules(cfg, algo)
     check_compile(cfg, resolve_device(cfg.device))
+
+
+#: the choices of the settings built after the environments (checked before them)
+STORAGES = ("tensor", "memmap")
+BACKENDS = ("csv", "tensorboard", "wandb")
+
+
+def check_schedules(cfg: DictConfig, algo: str) -> None:
+    """The schedules, counts and choices read once training runs, checked before it starts: a
+    period of 0 divides by zero hours into a run, a negative one turns checkpoints off, no
+    evaluation episode logs NaN returns, ``checkpoint.keep < 1`` keeps every checkpoint (0) or
+    deletes the one just written (< 0).
+
+    Raises:
+        ValueError: naming the setting, its value and what it accepts.
+    """
+    b = budget(cfg)
+    at_least_one = {
+        f"env.budget.{cfg.preset}.{key}": b.get(key)
+        for key in ("log_every", "eval_every", "checkpoint_every")
+    }
+    if algo == "dqn":
+        for key in ("eps_decay_frames", "target_update_every"):
+            at_least_one[f"env.budget.{cfg.preset}.{key}"] = b.get(key)
+    if algo == "td3":
+        at_least_one["td3.policy_delay"] = cfg.td3.policy_delay
+    at_least_one["logger.eval_episodes"] = cfg.logger.eval_episodes
+    at_least_one["checkpoint.keep"] = cfg.checkpoint.keep
+    at_least_one["collector.total_frames"] = cfg.collector.total_frames
+    for key, value in at_least_one.items():
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{key}={value} must be an integer >= 1")
+    if int(cfg.collector.init_random_frames) < 0:
+        raise ValueError(
+            f"collector.init_random_frames={cfg.collector.init_random_frames} must be 0 or more"
+        )
+    total, frames = int(cfg.collector.total_frames), int(cfg.collector.frames_per_batch)
+    if total % frames:
+        below, above = total // frames * frames, -(-total // frames) * frames
+        raise ValueError(
+            f"collector.total_frames={total} is not a multiple of collector.frames_per_batch="
+            f"{frames}: TorchRL's collector would run to {above} frames, so that runs with "
+            f"different batch sizes end at different frames; set collector.total_frames="
+            f"{below or above}" + (f" or {above}" if below else "")
+        )
+    for key, value, choices in (
+        ("replay_buffer.storage", cfg.replay_buffer.storage, STORAGES),
+        ("logger.backend", cfg.logger.backend, BACKENDS),
+    ):
+        if value not in choices:
+            raise ValueError(f"{key}={value} is unknown; valid choices: {', '.join(choices)}")
 
 
 def check_collector(cfg: DictConfig) -> None:
@@ -94,9 +148,7 @@ def check_collector(cfg: DictConfig) -> None:
             f"collector.frames_per_batch={envs * workers * max(1, -(-frames // (envs * workers)))}"
         )
     if int(cfg.optim.updates_per_batch) < 0:
-        raise ValueError(
-            f"optim.updates_per_batch={cfg.optim.updates_per_batch} must be 0 or more"
-        )
+        raise ValueError(f"optim.updates_per_batch={cfg.optim.updates_per_batch} must be 0 or more")
     size, batch = int(cfg.replay_buffer.size), int(cfg.optim.batch_size)
     if size < batch:
         raise ValueError(

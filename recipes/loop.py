@@ -8,7 +8,7 @@ script.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from fractions import Fraction
 from functools import partial
@@ -297,7 +297,7 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
 
     schedule = UpdateSchedule(cfg.optim.updates_per_batch, cfg.collector.frames_per_batch)
     loss_td = None
-    for batch in collector:
+    for batch in _batches(collector, exit_flag):
         if reward_scaling is not None:
             reward_scaling.observe(batch)
         batch = batch.reshape(-1)
@@ -347,11 +347,53 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
             save()
             last_ckpt = frames
         if exit_flag.requested:
-            print(f"{exit_flag.name}: checkpoint written at {frames} frames, exiting", flush=True)
             break
+    if exit_flag.requested:
+        if last_ckpt < frames:  # the collector stopped while the batch after it was collected
+            save()
+        print(f"{exit_flag.name}: checkpoint written at {frames} frames, exiting", flush=True)
     bar.close()
-    collector.shutdown()
-    eval_env.close()
+    try:
+        _close(collector.shutdown, exit_flag)
+        _close(eval_env.close, exit_flag)
+    finally:
+        exit_flag.finish()  # a caught preemption signal goes on to submitit's requeue
     metrics["frames"] = frames
-    exit_flag.finish()  # a caught preemption signal goes on to submitit's requeue
     return metrics
+
+
+def _batches(collector, exit_flag: GracefulExit) -> Iterator[TensorDictBase]:
+    """The collector's batches, until it is done or fails.
+
+    SLURM (``scancel``, the time limit, the preemption warning) signals every process of the
+    job, so the collector's worker processes (``collector.num_workers > 1``, a parallel
+    ``collector.num_envs > 1``) die of the same signal that the main process turns into a
+    checkpoint. Once a signal has been caught, their failure ends the batches instead of the
+    run: the loop's state is that of the last whole batch, which is then checkpointed."""
+    batches = iter(collector)
+    while True:
+        try:
+            batch = next(batches)
+        except StopIteration:
+            return
+        except Exception as error:
+            if not exit_flag.requested:
+                raise
+            print(
+                f"{exit_flag.name}: the collector's workers stopped too "
+                f"({type(error).__name__}: {error})",
+                flush=True,
+            )
+            return
+        yield batch
+
+
+def _close(close: Callable[[], object], exit_flag: GracefulExit) -> None:
+    """``close()``; after a caught signal, a failure of processes the signal killed is
+    reported, not raised (the checkpoint is written; what is left is to exit, or requeue)."""
+    try:
+        close()
+    except Exception as error:
+        if not exit_flag.requested:
+            raise
+        print(f"{exit_flag.name}: closing: {type(error).__name__}: {error}", flush=True)

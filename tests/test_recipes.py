@@ -137,6 +137,25 @@ INVALID = [
     # no GPU here: refused before any environment starts, naming the option and what it needs
     ("td3", "compile.cudagraphs=true",
      "compile.cudagraphs=true needs the update on a CUDA device: set device=cuda"),
+    # a period of 0 divided by zero once training ran; no episode logged NaN returns; keep=-1
+    # deleted the checkpoint just written, keep=0 kept all of them
+    ("dqn", "env.budget.cpu.eval_every=0", "env.budget.cpu.eval_every=0 must be an integer >= 1"),
+    ("sac", "env.budget.cpu.checkpoint_every=-5",
+     "env.budget.cpu.checkpoint_every=-5 must be an integer >= 1"),
+    ("dqn", "env.budget.cpu.target_update_every=0",
+     "env.budget.cpu.target_update_every=0 must be an integer >= 1"),
+    ("td3", "td3.policy_delay=0", "td3.policy_delay=0 must be an integer >= 1"),
+    ("sac", "logger.eval_episodes=0", "logger.eval_episodes=0 must be an integer >= 1"),
+    ("dqn", "checkpoint.keep=-1", "checkpoint.keep=-1 must be an integer >= 1"),
+    ("dqn", "checkpoint.keep=0", "checkpoint.keep=0 must be an integer >= 1"),
+    # TorchRL's collector rounds the total up to whole batches (here 175 frames of 160)
+    ("sac", "collector.total_frames=160",
+     "collector.total_frames=160 is not a multiple of collector.frames_per_batch=25: TorchRL's "
+     "collector would run to 175 frames"),
+    ("dqn", "replay_buffer.storage=disk",
+     "replay_buffer.storage=disk is unknown; valid choices: tensor, memmap"),
+    ("dqn", "logger.backend=mlflow",
+     "logger.backend=mlflow is unknown; valid choices: csv, tensorboard, wandb"),
 ]
 
 
@@ -319,6 +338,42 @@ def test_killed_run_resumes_from_its_checkpoint(sig, tmp_path):
     ]
     assert steps == list(range(500, 4001, 500))
 
+
+
+@pytest.mark.parametrize("workers", ["collector.num_workers=2", "collector.num_envs=2"])
+def test_a_signal_to_the_whole_process_group_still_checkpoints_and_exits_cleanly(workers, tmp_path):
+    """SLURM's scancel, time limit and preemption warning signal every process of the job: the
+    collector's worker processes (MultiSyncCollector's, ParallelEnv's) die at once, and the run
+    must still write its checkpoint, exit with 0 (so that a preemption handler can requeue it)
+    and resume from there."""
+    command = [
+        *recipe("dqn"),
+        f"hydra.run.dir={tmp_path}",
+        workers,
+        "collector.frames_per_batch=8",
+        "collector.total_frames=1600",
+        "collector.init_random_frames=200",
+        "env.budget.cpu.checkpoint_every=400",
+        "env.budget.cpu.log_every=400",
+        "env.budget.cpu.eval_every=100000",
+        "logger.progress=false",
+        "logger.eval_episodes=1",
+        "network.hidden=[32]",
+    ]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=ENV, cwd=ROOT, start_new_session=True)
+    _wait_for_checkpoint(tmp_path, proc, 400, timeout=600)
+    os.killpg(proc.pid, signal.SIGTERM)
+    output = proc.communicate(timeout=300)[0]
+    assert proc.returncode == 0, output[-3000:]
+    saved = int((tmp_path / "checkpoints" / "latest").read_text().strip().split("_")[1])
+    assert f"SIGTERM: checkpoint written at {saved} frames" in output
+    assert 400 <= saved < 1600
+    resumed = subprocess.run(command, capture_output=True, text=True, env=ENV, cwd=ROOT,
+                             timeout=900)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"at {saved} frames" in resumed.stdout
+    assert (tmp_path / "checkpoints" / "latest").read_text().strip() == "frames_000000001600"
 
 
 def composed(algo: str, *overrides: str):
