@@ -334,3 +334,55 @@ def test_targets_up_to_8_sigmas_outside_keep_their_whole_histogram(
     expected = np.array(masses) / sum(masses)
     got = F.hl_gauss_probs_uniform(torch.tensor(y, dtype=torch.float64), lo, hi, num_bins, ratio)
     np.testing.assert_allclose(got.numpy(), expected, rtol=1e-9, atol=1e-15)
+
+
+def test_float_ends_of_a_float64_target_are_made_in_float64():
+    # the ends given as Python floats used to become float32 tensors: 1000.1 in float32 is
+    # 1000.0999755859375, a shift of 2.4e-5 on bins 0.01 wide (an error of 5.9e-4 in p)
+    y = 1000.1234567
+    edges = np.linspace(1000.1, 1000.2, 11)
+    cdf = norm.cdf(edges, y, 0.75 * 0.01)
+    expected = np.diff(cdf) / (cdf[-1] - cdf[0])
+    target = torch.tensor([y], dtype=torch.float64)
+    for v_min in (1000.1, torch.tensor(1000.1, dtype=torch.float64)):
+        p = F.hl_gauss_probs_uniform(target, v_min, 1000.2, 10)
+        assert p.dtype == torch.float64
+        np.testing.assert_allclose(p.numpy()[0], expected, atol=1e-10)
+
+
+def test_integer_inputs_give_float_probabilities():
+    # the output dtype is the inputs' promoted one, but never an integer one
+    ints = F.hl_gauss_probs(torch.tensor(0), torch.tensor([-1, 0, 1]), 1.0)
+    floats = F.hl_gauss_probs(torch.tensor(0.0), torch.tensor([-1.0, 0.0, 1.0]), 1.0)
+    assert ints.dtype == torch.float32 and torch.equal(ints, floats)
+    assert torch.allclose(ints, torch.tensor([0.5, 0.5]))
+    mass = F.truncated_mass(torch.tensor(3), torch.arange(-2, 3), 1.0)
+    assert mass.dtype == torch.float32
+    assert mass.item() == pytest.approx(norm.cdf(1.0) + norm.cdf(-5.0), rel=1e-6)
+    uniform = F.hl_gauss_probs_uniform(torch.tensor(0), -1, 1, 4)
+    assert uniform.dtype == torch.float32 and uniform.sum().item() == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    "call,message",
+    [
+        (lambda: F.hl_gauss_probs(torch.tensor(4.0), torch.tensor([-1.0, 0.0, 1.0]), -0.1),
+         "sigma must be a finite number > 0, got -0.1"),
+        (lambda: F.hl_gauss_probs(torch.tensor(0.0), torch.tensor([-1.0, 0.0, 1.0]), 0.0),
+         "sigma must be a finite number > 0, got 0.0"),
+        (lambda: F.truncated_mass(torch.tensor(0.0), torch.tensor([-1.0, 1.0]), float("nan")),
+         "sigma must be a finite number > 0, got nan"),
+        (lambda: F.hl_gauss_probs_uniform(torch.tensor(0.0), 1.0, -1.0, 5),
+         "v_min=1.0 must be below v_max=-1.0"),
+        (lambda: F.hl_gauss_probs_uniform(torch.tensor(0.9), 1.0, 1.0, 5),
+         "v_min=1.0 must be below v_max=1.0"),
+        (lambda: F.hl_gauss_probs_uniform(torch.tensor(0.0), -1.0, 1.0, 0),
+         "num_bins must be an integer >= 1, got 0"),
+        (lambda: F.hl_gauss_probs_uniform(torch.tensor(0.0), -1.0, 1.0, 5, -0.5),
+         "sigma_ratio must be a finite number > 0, got -0.5"),
+    ],
+)
+def test_invalid_scalar_arguments_are_refused(call, message):
+    # Python numbers are checked (for free); tensors are not (that would sync with the device)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        call()

@@ -546,3 +546,16 @@ def test_two_hot_truncates_what_lies_beyond_the_outer_centres():
     targets = torch.tensor([0.9, 0.5, -0.8, -0.7])
     assert support.truncated_mass(targets).tolist() == [1.0, 0.0, 1.0, 0.0]
     assert support.out_of_range(targets).tolist() == [False, False, False, False]
+
+
+def test_half_precision_logits_decode_in_float32():
+    # the centres used to be cast to the logits' dtype: NaN in float16 beyond +-65504, and in
+    # bfloat16 a value of 1000.72 rounded to 1000
+    wide = FixedSupport(-1e5, 1e5, 51)
+    value = wide.decode(torch.zeros(51, dtype=torch.float16))
+    assert value.dtype == torch.float32 and abs(value.item()) < 1e-2
+    narrow = FixedSupport(1000.0, 1001.0, 51)
+    logits = torch.full((51,), -30.0)
+    logits[36] = 30.0  # exactly representable in bfloat16: the same softmax
+    assert torch.equal(narrow.decode(logits.bfloat16()), narrow.decode(logits))
+    assert narrow.decode(logits).item() == pytest.approx(1000.0 + 36.5 / 51, abs=1e-4)

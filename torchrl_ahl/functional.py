@@ -65,6 +65,21 @@ def _compute_dtype(*tensors: Tensor) -> torch.dtype:
     return torch.promote_types(dtype, torch.float32)
 
 
+def _out_dtype(*tensors: Tensor) -> torch.dtype:
+    """The promoted dtype of ``tensors``, or the default float dtype if that is not a float
+    (integer targets and edges give probabilities, not integers)."""
+    dtype = tensors[0].dtype
+    for t in tensors[1:]:
+        dtype = torch.promote_types(dtype, t.dtype)
+    return dtype if dtype.is_floating_point else torch.get_default_dtype()
+
+
+def _check_positive(name: str, value: object) -> None:
+    """A Python number (not a tensor: that would sync with the device) must be finite and > 0."""
+    if isinstance(value, (int, float)) and not 0.0 < float(value) < math.inf:
+        raise ValueError(f"{name} must be a finite number > 0, got {value}")
+
+
 def _as_last_dim(x: Tensor | float, like: Tensor) -> Tensor:
     x = torch.as_tensor(x, dtype=like.dtype, device=like.device)
     return x.unsqueeze(-1) if x.ndim > 0 else x
@@ -94,7 +109,8 @@ def hl_gauss_probs(target: Tensor, edges: Tensor, sigma: Tensor | float) -> Tens
         probabilities of shape ``broadcast(S, edges.shape[:-1]) + (m,)``, in the promoted dtype
         of ``target`` and ``edges`` (at least float32 internally).
     """
-    out_dtype = torch.promote_types(target.dtype, edges.dtype)
+    _check_positive("sigma", sigma)
+    out_dtype = _out_dtype(target, edges)
     dtype = _compute_dtype(target, edges)
     y = target.to(dtype).unsqueeze(-1)
     edges = edges.to(dtype)
@@ -176,10 +192,23 @@ def hl_gauss_probs_uniform(
         probabilities of shape ``broadcast(S, v_min.shape) + (m,)``, in the promoted dtype of
         ``target`` and the interval (at least float32 internally).
     """
-    lower = torch.as_tensor(v_min, device=target.device)
-    upper = torch.as_tensor(v_max, device=target.device)
+    if isinstance(v_min, (int, float)) and isinstance(v_max, (int, float)) and not v_min < v_max:
+        raise ValueError(f"v_min={v_min} must be below v_max={v_max}")
+    # Python numbers are made in the dtype of the tensors given (the target, a tensor end), at
+    # least the default float: a float64 target on float ends is computed in float64
+    given = [t.dtype for t in (target, v_min, v_max) if isinstance(t, Tensor)]
+    dtype = torch.get_default_dtype()
+    for d in given:
+        dtype = torch.promote_types(dtype, d) if d.is_floating_point else dtype
+    lower = torch.as_tensor(
+        v_min, dtype=None if isinstance(v_min, Tensor) else dtype, device=target.device
+    )
+    upper = torch.as_tensor(
+        v_max, dtype=None if isinstance(v_max, Tensor) else dtype, device=target.device
+    )
     if not lower.is_floating_point():
-        lower = lower.to(torch.get_default_dtype())
+        lower = lower.to(dtype)
+    lower = lower.to(torch.promote_types(lower.dtype, upper.dtype))
     grid = standard_grid(num_bins, sigma_ratio, _compute_dtype(target, lower), target.device)
     return _uniform_probs(target, lower, upper.to(lower.dtype), grid, sigma_ratio)
 
@@ -189,6 +218,9 @@ def standard_grid(
 ) -> Tensor:
     """The standardised edges ``(j - m / 2) / (sqrt(2) sigma_ratio)``, ``j = 0 .. m``, of ``m``
     equal bins relative to their midpoint (see :func:`hl_gauss_probs_uniform`)."""
+    if isinstance(num_bins, bool) or not isinstance(num_bins, int) or num_bins < 1:
+        raise ValueError(f"num_bins must be an integer >= 1, got {num_bins}")
+    _check_positive("sigma_ratio", sigma_ratio)
     grid = (torch.arange(num_bins + 1, dtype=torch.float64) - num_bins / 2) / (_SQRT2 * sigma_ratio)
     return grid.to(dtype=dtype, device=device)
 
@@ -198,7 +230,7 @@ def _uniform_probs(
 ) -> Tensor:
     """:func:`hl_gauss_probs_uniform` with its grid (:func:`standard_grid`) given, in the compute
     dtype: a support keeps the grid as a constant."""
-    out_dtype = torch.promote_types(target.dtype, lower.dtype)
+    out_dtype = _out_dtype(target, lower)
     dtype = _compute_dtype(target, lower)
     y, lower, upper = target.to(dtype), lower.to(dtype), upper.to(dtype)
     span = (grid.shape[-1] - 1) / (_SQRT2 * sigma_ratio)  # z_m - z_0
@@ -263,6 +295,7 @@ def truncated_mass(target: Tensor, edges: Tensor, sigma: Tensor | float) -> Tens
     Computed as ``Phi((l_0 - y) / sigma) + Phi((y - l_m) / sigma)``, which is exact both inside
     the support (two small tails) and far outside it (one tail close to 1).
     """
+    _check_positive("sigma", sigma)
     sigma = torch.as_tensor(sigma, dtype=_compute_dtype(target, edges), device=edges.device)
     return outside_mass(target, edges[..., 0], edges[..., -1], 1.0 / (_SQRT2 * sigma))
 
@@ -272,7 +305,7 @@ def outside_mass(target: Tensor, lower: Tensor, upper: Tensor, scale: Tensor | f
     ``(erfc((y - l_0) scale) + erfc((l_m - y) scale)) / 2``, i.e.
     ``Phi((l_0 - y) / sigma) + Phi((y - l_m) / sigma)`` (a support passes the scale of its
     equal bins without building the edges)."""
-    out_dtype = torch.promote_types(target.dtype, lower.dtype)
+    out_dtype = _out_dtype(target, lower)
     dtype = _compute_dtype(target, lower)
     y, lower, upper = target.to(dtype), lower.to(dtype), upper.to(dtype)
     tails = torch.erfc((y - lower) * scale) + torch.erfc((upper - y) * scale)

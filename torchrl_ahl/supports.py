@@ -267,13 +267,18 @@ class Support(nn.Module):
         return self._probs(self._to_space(target), lower.detach(), upper.detach())
 
     def decode(self, logits: Tensor) -> Tensor:
-        """Expected value of ``softmax(logits)`` over the centres, shape ``logits.shape[:-1]``."""
+        """Expected value of ``softmax(logits)`` over the centres, shape ``logits.shape[:-1]``,
+        computed (and returned) in at least float32 whatever the logits' dtype."""
         if logits.shape[-1] != self.num_bins:
             raise ValueError(
                 f"the critic outputs {logits.shape[-1]} logits per value but the support has "
                 f"num_bins={self.num_bins}: make the critic's last layer output num_bins features"
             )
-        return self._from_space(F.expected_value(logits, self.centres.to(logits.dtype)))
+        # in at least float32, as the interval is kept: half-precision centres round a value
+        # of 1000.74 to 1000 (bfloat16) and overflow beyond 65504 (float16)
+        # (a Python test, not torch.promote_types: that is an operator call, on the hot path)
+        dtype = logits.dtype if logits.dtype in (torch.float32, torch.float64) else torch.float32
+        return self._from_space(F.expected_value(logits.to(dtype), self.centres.to(dtype)))
 
     def projection_error(self, target: Tensor) -> Tensor:
         """``E_p[z] - y`` for each target: the error the encoding itself makes."""
