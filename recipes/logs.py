@@ -39,17 +39,38 @@ def truncate_csv_logs(run_dir: Path, frames: int) -> None:
         os.replace(tmp, path)
 
 
+def last_logged(run_dir: Path, name: str = "eval/return") -> tuple[int, float] | None:
+    """The step (frames) and value of the last row of scalar ``name``'s CSV log, or None
+    without one."""
+    path = run_dir / "logs" / "scalars" / f"{name}.csv"
+    if not path.is_file():
+        return None
+    rows = [r for r in path.read_text().splitlines() if r]
+    if not rows:
+        return None
+    step, value = rows[-1].split(",")[:2]
+    return int(float(step)), float(value)
+
+
 def last_logged_step(run_dir: Path, name: str = "eval/return") -> int | None:
     """The step (frames) of the last row of scalar ``name``'s CSV log, or None without one.
 
     A run whose checkpoints are gone but whose logs survive (a study's committed logs restored
     into a fresh checkout) is complete when its last evaluation is at the budget's end.
     """
-    path = run_dir / "logs" / "scalars" / f"{name}.csv"
-    if not path.is_file():
-        return None
-    rows = [r for r in path.read_text().splitlines() if r]
-    return int(float(rows[-1].split(",")[0])) if rows else None
+    last = last_logged(run_dir, name)
+    return None if last is None else last[0]
+
+
+def finished_metrics(run_dir: Path, frames: int) -> dict[str, float]:
+    """What a relaunch of a finished run returns: its ``frames`` and, from its CSV log, its
+    final ``eval/return`` (a Hydra sweeper optimising the return reads it; other backends log
+    no CSV, and the return is then missing)."""
+    metrics: dict[str, float] = {"frames": frames}
+    last = last_logged(run_dir, "eval/return")
+    if last is not None:
+        metrics["eval/return"] = last[1]
+    return metrics
 
 
 def log_metrics(logger: Logger | None, metrics: dict[str, float], step: int) -> None:

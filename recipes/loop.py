@@ -33,6 +33,7 @@ from recipes.config import budget, check_config, resolve_device, seed_everything
 from recipes.environments import make_env
 from recipes.evaluation import Throughput, episode_returns, evaluate
 from recipes.logs import (
+    finished_metrics,
     last_logged_step,
     log_metrics,
     loss_metrics,
@@ -209,7 +210,7 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     logged = last_logged_step(run_dir)
     if latest is None and (logged or 0) >= cfg.collector.total_frames > 0:
         print(f"run already complete (its logs end at {logged} frames; no checkpoint)")
-        return {"frames": logged}
+        return finished_metrics(run_dir, logged)
     device = resolve_device(cfg.device)
     seed_everything(cfg.seed)
     write_run_info(run_dir, cfg, algo)
@@ -255,7 +256,8 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     remaining = total - frames
     if remaining <= 0:
         print(f"run already complete ({frames} frames)")
-        return {"frames": frames}
+        eval_env.close()
+        return finished_metrics(run_dir, frames)
     collector = make_collector(
         cfg, agent.collect_policy, remaining, max(0, init_random_frames - frames), device
     )

@@ -237,10 +237,15 @@ def test_logs_without_checkpoints_mark_a_run_complete_or_are_restarted(tmp_path)
     evaluation is at the budget's end is not rerun; one whose logs stop short starts again from
     frame 0 with its old rows dropped, so no curve holds a step twice."""
     cfg = tiny("dqn", tmp_path)
-    train(cfg, "dqn", BUILDERS["dqn"])
+    final = train(cfg, "dqn", BUILDERS["dqn"])["eval/return"]
+    # relaunched with its checkpoint: not rerun, and it still returns its final return (what
+    # a Hydra sweeper optimising the return reads), as logged
+    assert train(cfg, "dqn", BUILDERS["dqn"]) == {"frames": 200, "eval/return": final}
     shutil.rmtree(tmp_path / "checkpoints")
     curve = (tmp_path / "logs" / "scalars" / "eval" / "return.csv").read_text()
-    assert train(cfg, "dqn", BUILDERS["dqn"]) == {"frames": 200}
+    last = float(curve.splitlines()[-1].split(",")[1])
+    assert train(cfg, "dqn", BUILDERS["dqn"]) == {"frames": 200, "eval/return": last}
+    assert last == pytest.approx(final)
     assert (tmp_path / "logs" / "scalars" / "eval" / "return.csv").read_text() == curve
     assert not (tmp_path / "checkpoints").exists() or not any((tmp_path / "checkpoints").iterdir())
 
