@@ -101,6 +101,23 @@ def test_study_aggregates_hand_worked(tmp_path):
     assert "| m1 | 6 |" in table
 
 
+def test_the_report_command_prints_its_table(tmp_path):
+    # python -m analysis.report <dirs> --out <dir>, as the README and scripts/main.sh run it
+    import subprocess
+    import sys
+
+    for seed in range(2):
+        _fake_run(tmp_path / "runs", "mse", seed, [0.0, 5.0 + seed], [0.0, 0.0])
+    result = subprocess.run(
+        [sys.executable, "-m", "analysis.report", str(tmp_path / "runs"), "--out",
+         str(tmp_path / "out")],
+        cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "| sac | Toy-v0 | mse | 2 | 5.5 [" in result.stdout
+    assert (tmp_path / "out" / "returns.png").is_file()
+
+
 def test_report_leaves_out_unfinished_runs_and_lists_them(tmp_path):
     # three seeds finished at 3,000 frames; a fourth killed at 2,000 of its 3,000 would enter
     # the table with its 2,000-frame return as a "final" one

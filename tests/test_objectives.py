@@ -692,6 +692,13 @@ def test_an_unknown_reduction_is_refused_at_construction(algo):
 def test_a_critic_count_below_one_is_refused(algo, count):
     with pytest.raises(ValueError, match=rf"num_qvalue_nets={count!r}: it must be an integer"):
         LOSSES[algo](FixedSupport(-5.0, 5.0, BINS), num_qvalue_nets=count)
+    # the MSE baselines too
+    from torchrl_ahl.baselines import MSESACLoss, MSETD3Loss
+
+    mse = {"sac": MSESACLoss, "td3": MSETD3Loss}[algo]
+    actor = (sac_actor if algo == "sac" else td3_actor)(OBS, ACT)[0]
+    with pytest.raises(ValueError, match=rf"num_qvalue_nets={count!r}: it must be an integer"):
+        mse(actor, plain_critic(OBS, ACT), num_qvalue_nets=count)
 
 
 def test_multi_discrete_action_spaces_are_refused():

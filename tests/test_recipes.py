@@ -113,14 +113,67 @@ def test_every_environment_kind_runs(algo, env, tmp_path):
     assert np.isfinite(metrics["eval/return"])
 
 
-@pytest.mark.parametrize("options", [
-    ["replay_buffer.prioritized=true"],
-    ["replay_buffer.storage=memmap", "logger.backend=tensorboard"],
-    ["collector.num_workers=2"],
+@pytest.mark.parametrize("algo,options", [
+    ("dqn", ["replay_buffer.prioritized=true"]),
+    ("sac", ["replay_buffer.prioritized=true"]),
+    ("td3", ["replay_buffer.prioritized=true"]),
+    ("dqn", ["replay_buffer.storage=memmap", "logger.backend=tensorboard"]),
+    ("dqn", ["collector.num_workers=2"]),
+    ("dqn", ["dqn.double_dqn=true"]),
 ])
-def test_collector_buffer_and_logger_options(options, tmp_path):
-    cfg = tiny("dqn", tmp_path, *options)
-    assert np.isfinite(train(cfg, "dqn", dqn.build)["eval/return"])
+def test_collector_buffer_and_logger_options(algo, options, tmp_path):
+    cfg = tiny(algo, tmp_path, *options)
+    assert np.isfinite(train(cfg, algo, BUILDERS[algo])["eval/return"])
+
+
+# every environment name the README lists, built and stepped (the kinds train above)
+NAMED_ENVS = [
+    *(("minatar", [f"env.name={game}"]) for game in
+      ("Asterix", "Breakout", "Freeway", "Seaquest", "SpaceInvaders")),
+    *(("mujoco", [f"env.name={name}-v5"]) for name in
+      ("HalfCheetah", "Hopper", "Walker2d", "Ant", "Humanoid", "HumanoidStandup")),
+    ("dmc", ["env.domain=fish", "env.task=swim"]),
+    ("atari", ["env.name=Pong", "env.sticky_actions=0.25"]),
+]
+
+
+@pytest.mark.parametrize("kind,names", NAMED_ENVS, ids=lambda v: v if isinstance(v, str) else
+                         "-".join(x.split("=")[1] for x in v))
+def test_every_named_environment_builds_and_steps(kind, names, tmp_path):
+    algo = "dqn" if kind in ("minatar", "atari") else "sac"
+    cfg = tiny(algo, tmp_path, f"env={kind}", *names)
+    env = make_env(cfg, train=True)
+    try:
+        rollout = env.rollout(5, break_when_any_done=False)
+        assert rollout.numel() == 5
+        assert torch.isfinite(rollout["next", "reward"].float()).all()
+        if kind == "atari":  # Machado et al. 2018's sticky actions reach ALE
+            assert _find_ale(env).getFloat("repeat_action_probability") == pytest.approx(0.25)
+    finally:
+        env.close()
+
+
+def _find_ale(env):
+    """The ALE interface under a TorchRL-transformed gymnasium Atari environment."""
+    inner = env
+    while not hasattr(inner, "_env"):
+        inner = inner.base_env
+    return inner._env.unwrapped.ale
+
+
+def test_a_run_without_its_buffer_in_the_checkpoint_refills_it_and_resumes(tmp_path):
+    """``checkpoint.save_buffer=false``: no buffer in any checkpoint; the resumed run refills
+    its buffer from the policy (no update until it holds a batch again) and finishes."""
+    cfg = tiny("dqn", tmp_path, "checkpoint.save_buffer=false")
+    first = train(cfg, "dqn", dqn.build)
+    checkpoints = sorted((tmp_path / "checkpoints").glob("frames_*"))
+    assert checkpoints and all(not (c / "buffer").exists() for c in checkpoints)
+    longer = tiny("dqn", tmp_path, "checkpoint.save_buffer=false", "collector.total_frames=300")
+    second = train(longer, "dqn", dqn.build)
+    assert second["frames"] == 300
+    # 100 new frames at one update per 4 frames (DQN's default), less the 16 frames (4 batches)
+    # that refill the buffer to a batch of 16 before updates restart
+    assert second["train/updates"] - first["train/updates"] == (100 - 16) // 4 + 1
 
 
 INVALID = [
@@ -433,6 +486,28 @@ def test_a_fresh_clone_default_dqn_run_starts_at_frame_0_and_stops_at_total_fram
     assert latest == "frames_000000000500"
 
 
+def test_a_local_launcher_sweep_runs_its_jobs_in_parallel_to_the_end(tmp_path):
+    """``hydra/launcher=local`` (joblib, what scripts/study.sh uses): two jobs at once, each
+    in its own directory, each to the end of its budget."""
+    result = subprocess.run(
+        [*recipe("dqn"), "-m", "hydra/launcher=local", "hydra.launcher.n_jobs=2", "seed=0,1",
+         f"hydra.sweep.dir={tmp_path}", "collector.total_frames=200",
+         "collector.init_random_frames=100", "env.budget.cpu.log_every=100",
+         "env.budget.cpu.eval_every=200", "logger.eval_episodes=1", "logger.progress=false",
+         "network.hidden=[16]", "network.num_bins=11", "optim.batch_size=16"],
+        cwd=ROOT,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, (result.stdout + result.stderr)[-3000:]
+    for seed in (0, 1):
+        run_dir = tmp_path / "CartPole-v1" / "ahl_gauss" / f"seed{seed}"
+        assert json.loads((run_dir / "run.json").read_text())["seed"] == seed
+        assert (run_dir / "checkpoints" / "latest").read_text().strip() == "frames_000000000200"
+
+
 def test_a_submitit_sweep_runs_every_job_to_the_end(tmp_path):
     """hydra-submitit pickles the task and unpickles it in a new process (SLURM does the
     same): both jobs of the sweep import the recipe and finish their budget."""
@@ -738,7 +813,7 @@ def test_cudagraphs_without_cuda_is_refused_before_any_environment(tmp_path):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device; "
                     "this machine has none (the CPU refusal is tested above)")
-@pytest.mark.parametrize("algo", ["sac", "td3"])
+@pytest.mark.parametrize("algo", ["dqn", "sac", "td3"])
 def test_cudagraph_update_matches_the_eager_update(algo, tmp_path):
     """The captured update replays new samples: from the same initial networks, eager and
     captured updates on the same batches give the same losses and parameters; a short run
@@ -752,7 +827,7 @@ def test_cudagraph_update_matches_the_eager_update(algo, tmp_path):
         torch.manual_seed(0)
         cfg = tiny(algo, tmp_path / name, "device=cuda", *options)
         agents[name] = BUILDERS[algo](cfg, env, device)
-    key = "loss_qvalue"
+    key = "loss" if algo == "dqn" else "loss_qvalue"
     for step, batch in enumerate(data):
         eager = agents["eager"].update(batch.clone(), step)
         graph = agents["graph"].update(batch.clone(), step)

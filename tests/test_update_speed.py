@@ -53,3 +53,13 @@ def test_out_of_range_flags_are_refused_naming_the_flag(flag, value, minimum, ca
         bench.main([flag, value])
     err = capsys.readouterr().err
     assert f"argument {flag}: must be an integer >= {minimum}, got {value}" in err
+
+
+def test_a_tiny_cpu_clock_run_prints_every_method(capsys):
+    # --clock cpu --threads 1, the README's command for a shared machine
+    bench.main(["--algos", "sac", "--bins", "11", "--repeats", "2", "--steps", "1",
+                "--threads", "1", "--clock", "cpu", "--methods", "mse", "hl_gauss"])
+    lines = capsys.readouterr().out.splitlines()
+    assert "1 threads" in lines[0] and "cpu ms per update" in lines[0]
+    rows = [line.split() for line in lines[2:]]
+    assert [r[2] for r in rows] == ["mse", "hl_gauss"] and rows[0][4] == "1.000"
