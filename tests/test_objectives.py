@@ -414,10 +414,29 @@ def test_n_step_targets_use_steps_to_next_obs():
     )
     torch.testing.assert_close(target, data["next", "reward"] + 0.9**3 * nxt)
     assert support.reward_max.item() == 0.0  # the estimator alone moves nothing
-    # the loss hands the rewards to the support with the targets
+    # the loss hands the rewards to the support with the targets, each n-step reward as its
+    # per-step equivalent R (1 - gamma) / (1 - gamma^n), so that r / (1 - gamma) bounds them
     _call(loss, data)
-    r = data["next", "reward"]
+    r = data["next", "reward"] * (1 - 0.9) / (1 - 0.9**3)
     assert support.reward_max.item() == pytest.approx(max(r.max().item(), 0.0))
+
+
+@pytest.mark.parametrize("name", ["reward_range", "reward_norm"])
+def test_reward_heuristics_bound_n_step_values_by_the_per_step_reward(name):
+    # a reward of 1 at every step, 3-step returns: R = 1 + g + g^2 and every value is at most
+    # 1 / (1 - g) = 100; R / (1 - g) would have put the interval's end at 297
+    from torchrl_ahl import NormalisedRewardSupport
+
+    gamma = 0.99
+    make = RewardRangeSupport if name == "reward_range" else NormalisedRewardSupport
+    support = make(-1.0, 1.0, BINS, gamma=gamma)
+    loss = _dqn(support)
+    loss.make_value_estimator(gamma=gamma)
+    data = _data(discrete=True)
+    data["next", "reward"] = torch.full((B, 1), 1 + gamma + gamma**2)
+    data["steps_to_next_obs"] = torch.full((B, 1), 3)
+    _call(loss, data)
+    assert support.v_max.item() == pytest.approx(1 / (1 - gamma), rel=1e-4)
 
 
 def test_double_dqn_uses_online_argmax_and_target_values():

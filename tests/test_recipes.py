@@ -486,34 +486,10 @@ def test_a_fresh_clone_default_dqn_run_starts_at_frame_0_and_stops_at_total_fram
     assert latest == "frames_000000000500"
 
 
-def test_a_local_launcher_sweep_runs_its_jobs_in_parallel_to_the_end(tmp_path):
-    """``hydra/launcher=local`` (joblib, what scripts/study.sh uses): two jobs at once, each
-    in its own directory, each to the end of its budget."""
+def _tiny_sweep(launcher: list[str], sweep_dir: Path) -> None:
+    """A two-seed sweep of a 200-frame DQN through ``launcher``; both jobs must finish."""
     result = subprocess.run(
-        [*recipe("dqn"), "-m", "hydra/launcher=local", "hydra.launcher.n_jobs=2", "seed=0,1",
-         f"hydra.sweep.dir={tmp_path}", "collector.total_frames=200",
-         "collector.init_random_frames=100", "env.budget.cpu.log_every=100",
-         "env.budget.cpu.eval_every=200", "logger.eval_episodes=1", "logger.progress=false",
-         "network.hidden=[16]", "network.num_bins=11", "optim.batch_size=16"],
-        cwd=ROOT,
-        env=ENV,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert result.returncode == 0, (result.stdout + result.stderr)[-3000:]
-    for seed in (0, 1):
-        run_dir = tmp_path / "CartPole-v1" / "ahl_gauss" / f"seed{seed}"
-        assert json.loads((run_dir / "run.json").read_text())["seed"] == seed
-        assert (run_dir / "checkpoints" / "latest").read_text().strip() == "frames_000000000200"
-
-
-def test_a_submitit_sweep_runs_every_job_to_the_end(tmp_path):
-    """hydra-submitit pickles the task and unpickles it in a new process (SLURM does the
-    same): both jobs of the sweep import the recipe and finish their budget."""
-    result = subprocess.run(
-        [*recipe("dqn"), "-m", "hydra/launcher=submitit_local", "seed=0,1",
-         f"hydra.sweep.dir={tmp_path}", "hydra.launcher.timeout_min=5",
+        [*recipe("dqn"), "-m", *launcher, "seed=0,1", f"hydra.sweep.dir={sweep_dir}",
          "collector.total_frames=200", "collector.init_random_frames=100",
          "env.budget.cpu.log_every=100", "env.budget.cpu.eval_every=200",
          "logger.eval_episodes=1", "logger.progress=false", "network.hidden=[16]",
@@ -526,10 +502,22 @@ def test_a_submitit_sweep_runs_every_job_to_the_end(tmp_path):
     )
     assert result.returncode == 0, (result.stdout + result.stderr)[-3000:]
     for seed in (0, 1):
-        run_dir = tmp_path / "CartPole-v1" / "ahl_gauss" / f"seed{seed}"
+        run_dir = sweep_dir / "CartPole-v1" / "ahl_gauss" / f"seed{seed}"
         assert json.loads((run_dir / "run.json").read_text())["seed"] == seed
         assert (run_dir / "checkpoints" / "latest").read_text().strip() == "frames_000000000200"
         assert _steps(run_dir, "train/updates")[-1] == 200
+
+
+def test_a_local_launcher_sweep_runs_its_jobs_in_parallel_to_the_end(tmp_path):
+    """``hydra/launcher=local`` (joblib, what scripts/study.sh uses): two jobs at once, each
+    in its own directory, each to the end of its budget."""
+    _tiny_sweep(["hydra/launcher=local", "hydra.launcher.n_jobs=2"], tmp_path)
+
+
+def test_a_submitit_sweep_runs_every_job_to_the_end(tmp_path):
+    """hydra-submitit pickles the task and unpickles it in a new process (SLURM does the
+    same): both jobs of the sweep import the recipe and finish their budget."""
+    _tiny_sweep(["hydra/launcher=submitit_local", "hydra.launcher.timeout_min=5"], tmp_path)
 
 
 def _transitions(env, n: int) -> TensorDict:

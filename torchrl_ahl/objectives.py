@@ -241,6 +241,27 @@ class _CategoricalCriticMixin:
         self._check_discount()
         return out
 
+    def _support_rewards(self, tensordict: TensorDictBase) -> Tensor | None:
+        """The batch's rewards as the support reads them (``None`` unless it ``uses_rewards``).
+
+        With n-step returns (TorchRL's ``MultiStep``: ``("next", "reward")`` holds the
+        discounted sum ``R = sum_{k<n} gamma^k r_{t+k}`` and the value estimator's
+        ``steps_to_next_obs`` entry holds ``n``), each reward is handed over as its per-step
+        equivalent ``R (1 - gamma) / (1 - gamma^n)``: a constant reward ``r`` gives back ``r``,
+        and ``|R| <= r_max (1 - gamma^n) / (1 - gamma)`` keeps the equivalent within
+        ``r_max``, so the reward heuristics' ``r / (1 - gamma)`` still bounds the values (it was
+        ``(1 - gamma^n) / (1 - gamma)`` times too wide: 2.97x at n = 3, gamma = 0.99)."""
+        if not self.support.uses_rewards:
+            return None
+        reward = tensordict.get(("next", self.tensor_keys.reward), None)
+        estimator = self.value_estimator
+        steps = tensordict.get(estimator.tensor_keys.steps_to_next_obs, None)
+        if reward is None or steps is None:
+            return reward
+        gamma = float(estimator.gamma)
+        steps = steps.to(reward.dtype).reshape(reward.shape)
+        return reward * ((1.0 - gamma) / (1.0 - gamma**steps))
+
     def _check_discount(self) -> None:
         support = getattr(self, "support", None)  # None while TorchRL's __init__ runs
         estimator = getattr(self, "_value_estimator", None)
@@ -293,7 +314,7 @@ class _CategoricalCriticMixin:
         the priority ``weights``. Returns the loss and the diagnostics."""
         valid = loss_mask(self, tensordict, target)
         self.support.update(
-            target, tensordict.get(("next", self.tensor_keys.reward)), logits=logits[0], mask=valid
+            target, self._support_rewards(tensordict), logits=logits[0], mask=valid
         )
         loss, diagnostics = self._cross_entropy(logits, target, valid)
         loss = self._reduce_loss(loss.sum(0), tensordict=tensordict, weights=weights)
@@ -512,10 +533,7 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
         target_value = self.td_target(td_copy)
         valid = loss_mask(self, tensordict, target_value)
         self.support.update(
-            target_value,
-            tensordict.get(("next", self.tensor_keys.reward)),
-            logits=logits,
-            mask=valid,
+            target_value, self._support_rewards(tensordict), logits=logits, mask=valid
         )
         self._set_priority(tensordict, pred_val_index, target_value)
         loss, diagnostics = self._cross_entropy(logits, target_value, valid)
