@@ -313,9 +313,7 @@ class _CategoricalCriticMixin:
         ``(num_critics, batch, num_bins)`` ``logits``, summed over the critics and reduced with
         the priority ``weights``. Returns the loss and the diagnostics."""
         valid = loss_mask(self, tensordict, target)
-        self.support.update(
-            target, self._support_rewards(tensordict), logits=logits[0], mask=valid
-        )
+        self.support.update(target, self._support_rewards(tensordict), logits=logits[0], mask=valid)
         loss, diagnostics = self._cross_entropy(logits, target, valid)
         loss = self._reduce_loss(loss.sum(0), tensordict=tensordict, weights=weights)
         return loss, diagnostics
