@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bench_cli import at_least
+from bench_cli import at_least, room_to_compile
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -213,8 +213,9 @@ def main(argv: list[str] | None = None) -> str:
     if "cudagraphs" in modes and not cuda:
         raise ValueError("--modes=cudagraphs needs --device=cuda")
     torch.set_flush_denormal(True)  # as the recipes train; off at the end (process-wide flag)
+    compiled = len(algos) * len(losses) * sum(m != "eager" for m in modes)
     try:
-        with tempfile.TemporaryDirectory() as tmp:
+        with tempfile.TemporaryDirectory() as tmp, room_to_compile(compiled):
             pipelines = []
             for algo in algos:
                 for loss in losses:

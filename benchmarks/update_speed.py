@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable
 
 import torch
-from bench_cli import at_least
+from bench_cli import at_least, room_to_compile
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torchrl._utils import compile_with_warmup
@@ -291,6 +291,11 @@ def time_algo(
     runners = {m: make_update(name, m, bins) for m in methods}
     if compile:
         runners = {m: (compile_with_warmup(s, warmup=1), fn) for m, (s, fn) in runners.items()}
+    with room_to_compile(len(methods) if compile else 0):
+        return _time_rounds(runners, methods, repeats, steps, now)
+
+
+def _time_rounds(runners, methods, repeats: int, steps: int, now) -> dict[str, list[float]]:
     batches = {m: [fn() for _ in range(4)] for m, (_, fn) in runners.items()}
     for m, (step, _) in runners.items():  # warm-up
         for i in range(5):

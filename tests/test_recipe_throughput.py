@@ -82,3 +82,29 @@ def test_counts_below_one_are_refused_naming_the_flag(flag, capsys):
     with pytest.raises(SystemExit):
         bench.main([flag, "0"])
     assert f"argument {flag}: must be an integer >= 1, got 0" in capsys.readouterr().err
+
+
+def test_room_to_compile_lets_each_of_many_updates_compile_its_own_frames():
+    """A frame recompiled once per guarded object (here: 12 distinct tags; in the benchmarks,
+    each pipeline's optimizers) falls back to eager after Dynamo's default 8; inside
+    ``room_to_compile`` every one gets its graph, and the default is back afterwards."""
+    import torch
+    import torch._dynamo
+    from bench_cli import room_to_compile
+    from torch._dynamo.utils import counters
+
+    def graphs(tags) -> int:
+        torch._dynamo.reset()
+        counters.clear()
+        f = torch.compile(lambda x, tag: x + len(tag) if tag.endswith("0") else x - 1,
+                          backend="eager")
+        for tag in tags:
+            f(torch.ones(2), tag)
+        return counters["stats"]["unique_graphs"]
+
+    tags = [f"t{i}0" for i in range(12)]
+    limit = torch._dynamo.config.recompile_limit
+    assert graphs(tags) == limit == 8
+    with room_to_compile(2):
+        assert graphs(tags) == 12
+    assert torch._dynamo.config.recompile_limit == limit

@@ -514,6 +514,28 @@ def test_a_local_launcher_sweep_runs_its_jobs_in_parallel_to_the_end(tmp_path):
     _tiny_sweep(["hydra/launcher=local", "hydra.launcher.n_jobs=2"], tmp_path)
 
 
+def test_the_slurm_launcher_config_is_submitits_with_the_requeue_settings():
+    """``hydra/launcher=slurm`` composes onto hydra-submitit's structured SLURM schema (an
+    unknown or mistyped key would fail here; the jobs themselves run in the submitit_local
+    test below: there is no SLURM on this machine), with the settings the README promises: a
+    preemption warning before the time limit, requeues, one GPU per job."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
+        cfg = compose(config_name="sac", overrides=["hydra/launcher=slurm"],
+                      return_hydra_config=True)
+    launcher = cfg.hydra.launcher
+    assert launcher._target_ == "hydra_plugins.hydra_submitit_launcher.submitit_launcher." \
+                                "SlurmLauncher"
+    assert launcher.signal_delay_s > 0 and launcher.max_num_timeout > 0
+    assert launcher.gpus_per_node == 1 and launcher.timeout_min == 2880
+    # the signal submitit sends before the limit is the one the recipes checkpoint on
+    from recipes.checkpointing import GracefulExit
+
+    assert signal.SIGUSR2 in GracefulExit.signals()
+
+
 def test_a_submitit_sweep_runs_every_job_to_the_end(tmp_path):
     """hydra-submitit pickles the task and unpickles it in a new process (SLURM does the
     same): both jobs of the sweep import the recipe and finish their budget."""
