@@ -274,21 +274,22 @@ def test_two_sided_collapses_after_values_fall():
 # -- stationary ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_two_sided_holds_still_on_a_fixed_distribution(seed):
-    """Settled (3,000 updates) on targets uniform in [-50, 80]: over the next 1,000 updates the
-    width changes by less than 2% and the direction of change flips at most 3 times (measured:
-    0 changes at all). On unbounded (Gaussian) targets each new record beyond the outer centre
-    still widens an end; ``benchmarks/support_streams.py`` reports that case."""
+    """Settled (3,000 updates) on targets uniform in [-50, 80], the interval does not move at
+    all over the next 1,000 updates. From the controller's thresholds: an end grows only when a
+    target lies beyond its outer bin centre, which no target of a bounded stream does once the
+    end rests ``margin`` (1.75) bins beyond the range; it shrinks only after ``patience``
+    (1,000) consecutive batches whose extremes all stay ``margin + 0.02 m`` (2.77) bins inside,
+    and a batch of 256 uniform targets falls short of its end of the range by a bin (2.7 of its
+    130 units) with probability (1 - 2.7 / 130)^256 = 0.5%. On unbounded (Gaussian) targets each
+    new record beyond the outer centre still widens an end; ``benchmarks/support_streams.py``
+    reports that case."""
     support = TwoSidedAdaptiveSupport(-1.0, 1.0, 51)
     draw = _uniform(-50.0, 80.0, seed)
     _feed(support, draw, 3000)
-    widths = []
+    settled = (support.v_min.item(), support.v_max.item())
     for _ in range(1000):
         support.update(draw())
-        widths.append((support.v_max - support.v_min).item())
-    assert max(widths) / min(widths) - 1 < 0.02
-    steps = [b - a for a, b in zip(widths, widths[1:], strict=False) if b != a]
-    flips = sum((a > 0) != (b > 0) for a, b in zip(steps, steps[1:], strict=False))
-    assert flips <= 3
+        assert (support.v_min.item(), support.v_max.item()) == settled
 
 
 # -- drift -----------------------------------------------------------------------------------------
