@@ -367,3 +367,59 @@ def test_mse_dqn_reduction_none_keeps_the_batch_shape():
     data = _data(discrete=True).reshape(4, 4)
     out = loss(data)
     assert out["loss"].shape == out["target_min"].shape == out["target_max"].shape == (4, 4)
+
+
+def test_a_copied_critic_decodes_on_the_live_interval_and_a_composite_spec_is_accepted():
+    # TorchRL's loss.get_stateful_net deep-copies the network: the copy must decode with the
+    # loss's support as it moves, not with the interval of the moment it was copied
+    import copy
+
+    from torchrl.data import Composite
+
+    from torchrl_ahl import CategoricalQValueActor, CategoricalQValueCritic, TwoSidedAdaptiveSupport
+
+    support = TwoSidedAdaptiveSupport(-1.0, 1.0, ATOMS)
+    critic = CategoricalQValueCritic(MLP(in_features=OBS + 1, out_features=ATOMS), support)
+    twin = copy.deepcopy(critic)
+    assert twin.support is support
+    support.update(torch.linspace(-50.0, 80.0, 64))
+    data = TensorDict(observation=torch.randn(B, OBS), action=torch.randn(B, 1), batch_size=[B])
+    assert torch.equal(twin(data.clone())["state_action_value"],
+                       critic(data.clone())["state_action_value"])
+    # env.full_action_spec is a Composite with the action's spec under "action"
+    net = MLP(in_features=OBS, out_features=N_ACTIONS * ATOMS, num_cells=[16])
+    actor = CategoricalQValueActor(net, support, Composite(action=OneHot(N_ACTIONS)))
+    assert actor(_data(discrete=True))["action"].shape == (B, N_ACTIONS)
+
+
+@pytest.mark.parametrize("algo", ["dqn", "sac"])
+def test_a_copied_loss_is_independent_and_its_critic_decodes_with_its_own_support(algo):
+    # copy.deepcopy of a whole loss: a new support (moving the copy's leaves the original's
+    # where it was), and the copied critic decodes with the copy's support, not the original's
+    import copy
+
+    from torchrl_ahl import (
+        AHLGaussianDQNLoss,
+        AHLGaussianSACLoss,
+        CategoricalQValueActor,
+        CategoricalQValueCritic,
+        TwoSidedAdaptiveSupport,
+    )
+    from torchrl_ahl.modules import find_support
+
+    support = TwoSidedAdaptiveSupport(-1.0, 1.0, ATOMS)
+    if algo == "dqn":
+        net = MLP(in_features=OBS, out_features=N_ACTIONS * ATOMS, num_cells=[16])
+        loss = AHLGaussianDQNLoss(CategoricalQValueActor(net, support, OneHot(N_ACTIONS)),
+                                  action_space="one_hot")
+        network = "value_network"
+    else:
+        actor, _, spec = _sac_parts()
+        critic = CategoricalQValueCritic(MLP(in_features=OBS + ACT, out_features=ATOMS), support)
+        loss = AHLGaussianSACLoss(actor, critic, action_spec=spec)
+        network = "qvalue_network"
+    twin = copy.deepcopy(loss)
+    assert twin.support is not support
+    assert find_support(getattr(twin, network)) is twin.support
+    twin.support.update(torch.linspace(-50.0, 80.0, 64))
+    assert (support.v_min.item(), support.v_max.item()) == (-1.0, 1.0)

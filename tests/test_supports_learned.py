@@ -596,3 +596,18 @@ def test_an_end_that_grows_alone_leaves_its_extreme_margin_bins_inside(seed):
         torch.testing.assert_close(gap, torch.tensor(support.margin), rtol=1e-3, atol=1e-3)
         checked["shrinking" if shrinking[other] else "still"] += 1
     assert checked["shrinking"] > 0 and checked["still"] > 0  # both cases met
+
+
+def test_dysel_gradient_on_a_symmetric_interval_splits_the_width_term_as_autograd():
+    # |v_min| == |v_max| (the defaults' start): max's subgradient is split evenly, not given
+    # to the lower end alone (which moved v_min only on the first update)
+    support = DySELSupport(-10.0, 10.0, num_bins=32).double()
+    target = torch.linspace(-10.15, 10.15, 64, dtype=torch.float64)
+    logits = torch.randn(64, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    lower = torch.tensor(-10.0, dtype=torch.float64, requires_grad=True)
+    upper = torch.tensor(10.0, dtype=torch.float64, requires_grad=True)
+    objective = _dysel_objective(support, target, logits, lower, upper, 0.7)
+    expected = torch.stack(torch.autograd.grad(objective, [lower, upper]))
+    grads, _ = support.support_grad(target, logits)
+    torch.testing.assert_close(grads[0] + grads[1] + 0.7 * grads[2], expected, rtol=1e-6,
+                               atol=1e-9)

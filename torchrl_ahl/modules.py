@@ -17,6 +17,7 @@ trained on. TorchRL builds functional parameters from ``named_parameters`` and
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from functools import partial
 
@@ -25,7 +26,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
-from torchrl.data import TensorSpec
+from torchrl.data import Composite, TensorSpec
 from torchrl.data.utils import _find_action_space
 from torchrl.modules import DistributionalQValueModule, QValueModule
 
@@ -76,12 +77,24 @@ def break_ties(module: nn.Module) -> nn.Module:
     return module
 
 
+def deepcopy_module(module: nn.Module, memo: dict) -> nn.Module:
+    """``copy.deepcopy``'s default for ``module`` (a new instance, its ``__dict__`` deep-copied
+    with ``memo``), for classes whose ``__deepcopy__`` first seeds ``memo``."""
+    copied = type(module).__new__(type(module))
+    memo[id(module)] = copied
+    for name, value in module.__dict__.items():
+        copied.__dict__[name] = copy.deepcopy(value, memo)
+    return copied
+
+
 class SupportDecoder(nn.Module):
     """Maps logits ``(..., num_bins)`` to the value they represent, ``E_softmax[centres]``.
 
     The support is held by reference (not a submodule), but its state is part of the decoder's
     ``state_dict`` under ``support.``: saving a critic saves its interval, and loading restores
-    it into the support the decoder refers to (which is the loss's too).
+    it into the support the decoder refers to (which is the loss's too). ``copy.deepcopy`` of a
+    critic keeps that reference: the copy decodes on the live interval, not on a frozen copy of
+    it (pickling, as ``torch.save`` does, copies the support).
 
     Args:
         support: the support whose centres decode the logits. Held by reference only.
@@ -108,6 +121,14 @@ class SupportDecoder(nn.Module):
     def forward(self, logits: Tensor) -> Tensor:
         value = self.support.decode(logits)
         return value.unsqueeze(-1) if self.keepdim else value
+
+    def __deepcopy__(self, memo: dict) -> SupportDecoder:
+        # a copy of a critic (TorchRL's loss.get_stateful_net, a user's evaluation copy) decodes
+        # with the same support as the original, the loss's, which moves: a deep copy of it
+        # would decode on the interval of the moment it was made. An independent support is
+        # built and given explicitly.
+        memo.setdefault(id(self.support), self.support)
+        return deepcopy_module(self, memo)
 
     def extra_repr(self) -> str:
         return f"num_bins={self.support.num_bins}, keepdim={self.keepdim}"
@@ -219,8 +240,15 @@ class CategoricalQValueActor(TensorDictSequential):
                 f"{space_name!r}): it needs a OneHot or Categorical spec, one value (one "
                 "histogram) per action"
             )
-        space = getattr(spec, "space", None)
-        num_actions = int(space.n) if hasattr(space, "n") else int(spec.shape[-1])
+        # env.full_action_spec is a Composite holding the action's spec, as QValueActor accepts
+        action = spec["action"] if isinstance(spec, Composite) and "action" in spec.keys() else spec
+        if isinstance(action, Composite):
+            raise ValueError(
+                f"CategoricalQValueActor got a Composite spec without an 'action' entry (keys: "
+                f"{list(action.keys())}): pass the action's OneHot or Categorical spec"
+            )
+        space = getattr(action, "space", None)
+        num_actions = int(space.n) if hasattr(space, "n") else int(action.shape[-1])
         head = nn.Sequential(network, BinsView(num_actions, support.num_bins))
         super().__init__(
             TensorDictModule(head, in_keys=list(in_keys), out_keys=[logits_key]),

@@ -44,6 +44,7 @@ The baselines (TorchRL's MSE losses and C51 with the same diagnostics) are in
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -58,7 +59,7 @@ from torchrl.objectives import DQNLoss, LossModule, SACLoss, TD3Loss
 from torchrl.objectives.utils import _select_action_value, _vmap_func
 
 from torchrl_ahl import functional as F
-from torchrl_ahl.modules import CategoricalQValueCritic, find_support
+from torchrl_ahl.modules import CategoricalQValueCritic, deepcopy_module, find_support
 from torchrl_ahl.supports import Support
 
 __all__ = [
@@ -210,6 +211,15 @@ class _CategoricalCriticMixin:
 
     #: the ``tensor_keys`` field naming the critic's logits
     _logits_field = "state_action_value_logits"
+
+    def __deepcopy__(self, memo: dict):
+        # a copy of the loss is independent of the original: it gets its own support, and its
+        # copied critic decodes with that one (a critic copied alone keeps the loss's support:
+        # SupportDecoder.__deepcopy__), whatever order the copy visits them in
+        support = self.__dict__["_modules"]["support"]
+        if id(support) not in memo:
+            memo[id(support)] = copy.deepcopy(support, memo)
+        return deepcopy_module(self, memo)
 
     def _logits(self, tensordict: TensorDictBase) -> Tensor:
         """The critic's logits in ``tensordict`` (written by the critic's call), or a

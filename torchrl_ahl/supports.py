@@ -1302,15 +1302,13 @@ class DySELSupport(IntervalSupport):
         sigma = r * width
         edges = self._edges(lower, upper)
         trunc = F.truncated_mass(y, edges, sigma).mean()
-        # width: alpha * max(|v_min|, |v_max|) / w, w held constant
-        lower_larger = lower.abs() >= upper.abs()
-        zero = torch.zeros_like(lower)
-        d_width = torch.stack(
-            [
-                torch.where(lower_larger, torch.sign(lower), zero),
-                torch.where(lower_larger, zero, torch.sign(upper)),
-            ]
-        ) * (self.alpha / width)
+        # width: alpha * max(|v_min|, |v_max|) / w, w held constant; the larger end takes the
+        # whole gradient, and on a tie (a symmetric interval, the defaults' start) each end
+        # half of it, as autograd splits torch.maximum's
+        share = 0.5 + 0.5 * torch.sign(lower.abs() - upper.abs())  # the lower end's: 1, 1/2, 0
+        d_width = torch.stack([share * torch.sign(lower), (1.0 - share) * torch.sign(upper)]) * (
+            self.alpha / width
+        )
         # constraint: Z = Phi(A + m / r) - Phi(A), A = (m / r) (v_min - y) / span
         near = torch.clamp(y, lower - self.grad_sigmas * sigma, upper + self.grad_sigmas * sigma)
         a = (lower - near) / sigma
