@@ -10,6 +10,9 @@ import os
 import random
 import shutil
 import signal
+import sys
+import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -99,9 +102,18 @@ class GracefulExit:
     handler the run just returns. SIGKILL cannot be caught: the run then resumes from the
     previous checkpoint."""
 
+    #: seconds a run may take to finish after a caught signal before :meth:`_stuck` acts
+    #: (under SLURM's default KillWait of 30 s, after which SIGKILL follows)
+    grace_s = 15.0
+
     def __init__(self) -> None:
         self.requested = False
         self.signum: int | None = None
+        #: set by the loop while it waits for the collector's next batch, when its state is
+        #: that of the last whole batch
+        self.waiting = False
+        #: called by :meth:`_stuck` to write the checkpoint (the loop sets it)
+        self.checkpoint: Callable[[], None] | None = None
         self._previous: dict[int, object] = {}
         for sig in self.signals():
             try:
@@ -122,8 +134,40 @@ class GracefulExit:
         return signal.Signals(self.signum).name if self.signum is not None else ""
 
     def _handle(self, signum, frame) -> None:
+        if not self.requested:
+            timer = threading.Timer(self.grace_s, self._stuck)
+            timer.daemon = True
+            timer.start()
         self.requested = True
         self.signum = signum
+
+    def _stuck(self) -> None:
+        """The run has not finished ``grace_s`` after the signal. A worker killed by the same
+        signal halfway through writing a batch can leave the loop blocked on the rest of it for
+        good; blocked there, the loop's state is that of the last whole batch, so it is
+        checkpointed from here, the signal handed on (submitit's requeue) and the process
+        ended. Blocked anywhere else, it is left to finish (or to SLURM's SIGKILL)."""
+        if not self.waiting or self.checkpoint is None:
+            return
+        print(
+            f"{self.name}: the collector did not return {self.grace_s:.0f} s after the signal; "
+            "checkpointing the last whole batch from the watchdog",
+            flush=True,
+        )
+        code = 0
+        try:
+            self.checkpoint()
+            previous = self._previous.get(self.signum)
+            if callable(previous):
+                previous(self.signum, None)
+        except SystemExit as done:  # submitit's handler requeues, then exits
+            code = done.code if isinstance(done.code, int) else 0
+        except BaseException as error:  # noqa: BLE001 - report, then end the process anyway
+            print(f"{self.name}: watchdog checkpoint failed: {error!r}", flush=True)
+            code = 1
+        finally:
+            sys.stdout.flush()
+            os._exit(code)
 
     def finish(self) -> None:
         """Put the previous handlers back; then, if a signal was caught, call the handler that

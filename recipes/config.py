@@ -97,6 +97,10 @@ def check_schedules(cfg: DictConfig, algo: str) -> None:
             continue
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{key}={value} must be an integer >= 1")
+    if algo == "dqn":
+        eps = cfg.dqn.get("eval_eps", 0.0)
+        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 <= eps < 1.0:
+            raise ValueError(f"dqn.eval_eps={eps} must be a number in [0, 1)")
     if int(cfg.collector.init_random_frames) < 0:
         raise ValueError(
             f"collector.init_random_frames={cfg.collector.init_random_frames} must be 0 or more"

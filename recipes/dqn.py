@@ -25,6 +25,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
+from torchrl.data import OneHot
 from torchrl.envs import EndOfLifeTransform, EnvBase
 from torchrl.modules import DistributionalQValueActor, EGreedyModule, QValueActor
 from torchrl.objectives import HardUpdate
@@ -130,15 +131,54 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> Agent:
     def after_batch(frames: int) -> None:
         exploration.step(frames_per_batch)
 
+    eval_policy = actor
+    eval_eps = float(cfg.dqn.get("eval_eps", 0.0))
+    if eval_eps > 0:
+        one_hot = isinstance(spec, OneHot)
+        eval_policy = TensorDictSequential(
+            actor, EvaluationEpsilonGreedy(eval_eps, int(num_actions), one_hot)
+        )
     return Agent(
         loss=loss,
         collect_policy=collect_policy,
-        eval_policy=actor,
+        eval_policy=eval_policy,
         optimizers={"critic": optim},
         update=update,
         after_batch=after_batch,
         stateful={"target_updater": target_updater},
     )
+
+
+class EvaluationEpsilonGreedy(nn.Module):
+    """The evaluation protocol's epsilon-greedy: with probability ``eps`` a uniformly random
+    action replaces the greedy one (Mnih et al. 2015 evaluate at 0.05; Machado et al. 2018 and
+    Dopamine at 0.001), whatever the exploration type (evaluation runs deterministic, which
+    turns TorchRL's ``EGreedyModule`` off). It draws from its own generator, which the loop
+    reseeds with the evaluation environment (:meth:`reseed`): the training RNG is untouched,
+    and an evaluation at a given frame takes the same actions whether or not the run resumed
+    before it."""
+
+    def __init__(self, eps: float, num_actions: int, one_hot: bool, action_key="action"):
+        super().__init__()
+        self.eps, self.num_actions, self.one_hot = float(eps), int(num_actions), one_hot
+        self.action_key = action_key
+        self.generator = torch.Generator()
+
+    def reseed(self, seed: int) -> None:
+        """Restart the draws from ``seed``."""
+        self.generator.manual_seed(int(seed))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(self.action_key)
+        batch = action.shape[:-1] if self.one_hot else action.shape
+        explore = torch.rand(batch, generator=self.generator) < self.eps
+        random = torch.randint(self.num_actions, batch, generator=self.generator)
+        explore, random = explore.to(action.device), random.to(action.device)
+        if self.one_hot:
+            random = nn.functional.one_hot(random, self.num_actions).to(action.dtype)
+            explore = explore.unsqueeze(-1)
+        tensordict.set(self.action_key, torch.where(explore, random.to(action.dtype), action))
+        return tensordict
 
 
 @hydra.main(config_path="conf", config_name="dqn", version_base="1.3")

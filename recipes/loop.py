@@ -297,6 +297,11 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
             buffer if cfg.checkpoint.save_buffer else None,
         )
 
+    def checkpoint_from_watchdog() -> None:
+        save()
+        print(f"{exit_flag.name}: checkpoint written at {frames} frames, exiting", flush=True)
+
+    exit_flag.checkpoint = checkpoint_from_watchdog
     schedule = UpdateSchedule(cfg.optim.updates_per_batch, cfg.collector.frames_per_batch)
     loss_td = None
     for batch in _batches(collector, exit_flag):
@@ -306,13 +311,22 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
         frames += batch.numel()
         buffer.extend(batch)
         recent_returns += episode_returns(batch)
-        if frames >= init_random_frames and len(buffer) >= cfg.optim.batch_size:
+        learned = frames >= init_random_frames and len(buffer) >= cfg.optim.batch_size
+        if learned:
             out, updates = learn(
                 agent, buffer, schedule(batch.numel()), updates, device, reward_scaling
             )
             loss_td = out if out is not None else loss_td
-            collector.update_policy_weights_()
         agent.after_batch(frames)
+        if learned and not exit_flag.requested:
+            # the workers' weights (and exploration state) for the next batch. This waits on
+            # the workers, which a signal to the process group kills: not called once one was
+            # caught, and watched while it runs (the loop's state is whole here)
+            exit_flag.waiting = True
+            try:
+                collector.update_policy_weights_()
+            finally:
+                exit_flag.waiting = False
         bar.update(batch.numel())
 
         done = frames >= total
@@ -334,6 +348,9 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
             # seeded from the frame count: the same episodes at a given frame whether or not the
             # run was interrupted and resumed before it
             eval_env.set_seed(int(cfg.seed) + 10_000 + frames)
+            for module in agent.eval_policy.modules():  # e.g. DQN's evaluation epsilon
+                if callable(getattr(module, "reseed", None)):
+                    module.reseed(int(cfg.seed) + 10_000 + frames)
             agent.eval_policy.eval()
             ret = evaluate(
                 eval_env,
@@ -371,9 +388,12 @@ def _batches(collector, exit_flag: GracefulExit) -> Iterator[TensorDictBase]:
     job, so the collector's worker processes (``collector.num_workers > 1``, a parallel
     ``collector.num_envs > 1``) die of the same signal that the main process turns into a
     checkpoint. Once a signal has been caught, their failure ends the batches instead of the
-    run: the loop's state is that of the last whole batch, which is then checkpointed."""
+    run: the loop's state is that of the last whole batch, which is then checkpointed. Should
+    the wait never end (a worker killed halfway through writing a batch), GracefulExit's
+    watchdog checkpoints that state after ``grace_s`` and ends the process."""
     batches = iter(collector)
     while True:
+        exit_flag.waiting = True  # the loop's state is whole: GracefulExit's watchdog may save it
         try:
             batch = next(batches)
         except StopIteration:
@@ -387,6 +407,8 @@ def _batches(collector, exit_flag: GracefulExit) -> Iterator[TensorDictBase]:
                 flush=True,
             )
             return
+        finally:
+            exit_flag.waiting = False
         yield batch
 
 

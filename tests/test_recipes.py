@@ -10,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -452,6 +453,62 @@ def test_sizes_default_to_the_preset_budget_and_have_short_overrides(algo, env, 
     assert cfg.collector.total_frames == 500
     # the three recipes share one base config: what is not an algorithm's own is the same
     assert composed(algo).checkpoint == composed("dqn").checkpoint
+
+
+def test_dqn_evaluates_epsilon_greedy_from_its_own_generator(tmp_path):
+    """``dqn.eval_eps``: at 1 every evaluation action is uniform over the actions, at 0 the
+    greedy one; its draws come from a generator the loop reseeds with the evaluation
+    environment, so the training RNG is untouched and an evaluation at a frame repeats."""
+    from recipes.dqn import EvaluationEpsilonGreedy
+
+    greedy = TensorDict(action=torch.nn.functional.one_hot(torch.zeros(4000, dtype=torch.long), 3),
+                        batch_size=[4000])
+    module = EvaluationEpsilonGreedy(1.0, 3, one_hot=True)
+    module.reseed(0)
+    state = torch.get_rng_state()
+    counts = module(greedy.clone())["action"].sum(0)
+    assert torch.equal(torch.get_rng_state(), state)  # the training RNG is untouched
+    # uniform: each count within 4 standard deviations of 4000 / 3 (sd = sqrt(4000 * 2/9) = 30)
+    assert ((counts - 4000 / 3).abs() < 4 * 30).all()
+    module.reseed(0)
+    assert torch.equal(module(greedy.clone())["action"].sum(0), counts)  # reseeded: repeats
+    assert torch.equal(EvaluationEpsilonGreedy(0.0, 3, one_hot=True)(greedy.clone())["action"],
+                       greedy["action"])
+    categorical = EvaluationEpsilonGreedy(1.0, 3, one_hot=False)
+    drawn = categorical(TensorDict(action=torch.zeros(4000, dtype=torch.long),
+                                   batch_size=[4000]))["action"]
+    assert set(drawn.tolist()) == {0, 1, 2}
+    # through the recipe: the evaluation policy carries it, and a run evaluates with it
+    cfg = tiny("dqn", tmp_path, "dqn.eval_eps=0.05")
+    env = make_env(cfg, train=False)
+    agent = dqn.build(cfg, env, torch.device("cpu"))
+    env.close()
+    (added,) = [m for m in agent.eval_policy.modules() if isinstance(m, EvaluationEpsilonGreedy)]
+    assert added.eps == 0.05
+    assert not any(isinstance(m, EvaluationEpsilonGreedy)
+                   for m in dqn.build(tiny("dqn", tmp_path), make_env(cfg, train=False),
+                                      torch.device("cpu")).eval_policy.modules())
+    metrics = train(cfg, "dqn", dqn.build)
+    assert np.isfinite(metrics["eval/return"])
+    with pytest.raises(ValueError, match=r"dqn.eval_eps=1.5 must be a number in \[0, 1\)"):
+        train(tiny("dqn", tmp_path / "bad", "dqn.eval_eps=1.5"), "dqn", dqn.build)
+
+
+def test_paper_budgets_carry_their_papers_update_ratio_and_buffer_storage():
+    """MinAtar's paper preset is Young & Tian's DQN: one update of 32 transitions per frame (4
+    per collected batch of 4 frames), so that 1000 updates between target copies are 1000
+    frames; the other presets keep DQN's one update of 64 per 4 frames. Atari's paper buffer
+    (1M transitions, about 56 GB) is on disk. Command-line values still win."""
+    paper = composed("dqn", "env=minatar", "preset=paper")
+    assert (paper.optim.batch_size, paper.optim.updates_per_batch) == (32, 4)
+    assert paper.collector.frames_per_batch == 4
+    assert paper.env.budget.paper.target_update_every == 1000
+    cpu = composed("dqn", "env=minatar")
+    assert (cpu.optim.batch_size, cpu.optim.updates_per_batch) == (64, 1)
+    assert composed("dqn", "env=atari", "preset=paper").replay_buffer.storage == "memmap"
+    assert composed("dqn", "env=atari").replay_buffer.storage == "tensor"
+    override = composed("dqn", "env=minatar", "preset=paper", "optim.batch_size=128")
+    assert override.optim.batch_size == 128
 
 
 def _steps(run_dir: Path, name: str) -> list[int]:
@@ -956,3 +1013,36 @@ def test_c51_has_as_many_atoms_as_network_num_bins(tmp_path):
     atoms = agent.loss.value_network_params["support"]
     assert atoms.numel() == 21
     assert (atoms.min().item(), atoms.max().item()) == (cfg.loss.v_min, cfg.loss.v_max)
+
+
+
+def test_a_loop_stuck_waiting_for_a_batch_after_a_signal_is_checkpointed_by_the_watchdog():
+    """A worker killed by the signal halfway through writing a batch can leave the main process
+    blocked on the rest of it for good (seen once in three CI runs of the process-group test
+    above). Blocked there, the loop's state is whole: ``grace_s`` after the signal the watchdog
+    writes the checkpoint and ends the process with 0 (in a child process: it calls _exit)."""
+    script = textwrap.dedent("""
+        import os, signal, threading, time
+        from recipes.checkpointing import GracefulExit
+        from recipes.loop import _batches
+
+        def collector():
+            yield "first"
+            time.sleep(120)  # blocked, as on a pipe whose writer died mid-message
+            yield "never"
+
+        flag = GracefulExit()
+        flag.grace_s = 1.0
+        flag.checkpoint = lambda: print("checkpointed", flush=True)
+        for batch in _batches(collector(), flag):
+            print("got", batch, flush=True)
+            threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGTERM)).start()
+        print("the loop went on", flush=True)
+    """)
+    start = time.monotonic()
+    result = subprocess.run([PYTHON, "-c", script], cwd=ROOT, env=ENV, capture_output=True,
+                            text=True, timeout=100)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.splitlines()[0] == "got first"
+    assert "checkpointed" in result.stdout and "the loop went on" not in result.stdout
+    assert time.monotonic() - start < 60

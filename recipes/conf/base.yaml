@@ -27,7 +27,8 @@ optim:
   gamma: 0.99
 replay_buffer:
   size: ${env.budget.${preset}.buffer_size}
-  storage: tensor    # tensor (RAM) or memmap (disk, for Atari-size buffers)
+  # tensor (RAM) or memmap (disk, for Atari-size buffers; Atari's paper budget sets it)
+  storage: ${oc.select:env.budget.${preset}.storage,tensor}
   prioritized: false
   alpha: 0.6   # priority = td_error ** alpha: td_error is |delta| in SAC, delta^2 in DQN and TD3
   beta: 0.4

@@ -24,7 +24,8 @@ budget:
   paper:
     total_frames: 5000000
     init_random_frames: 20000
-    buffer_size: 1000000
+    buffer_size: 1000000   # two 4x84x84 uint8 stacks each: about 56 GB, so on disk
+    storage: memmap
     eps_decay_frames: 250000
     target_update_every: 2000   # updates (8000 agent steps at one update per 4)
     log_every: 10000

@@ -1,7 +1,9 @@
 # MinAtar (Young & Tian 2019): Asterix, Breakout, Freeway, Seaquest, SpaceInvaders on a
 # 10x10xC grid, the CPU-scale stand-in for Atari. env.name=<Game>. Paper preset: the MinAtar
-# paper's DQN (5M frames, 100k buffer, target every 1000 updates, epsilon from 1 over 100k
-# frames; the paper ends at 0.1, the recipe at dqn.eps_end=0.05 unless told dqn.eps_end=0.1).
+# paper's DQN (Young & Tian 2019, examples/dqn.py: 5M frames, 100k buffer, one update of 32
+# transitions per frame, target every 1000 updates = 1000 frames, epsilon from 1 over 100k
+# frames; the paper ends at 0.1, the recipe at dqn.eps_end=0.05 unless told dqn.eps_end=0.1;
+# the paper's optimizer is RMSProp, the recipe's Adam at the same learning rate).
 kind: minatar
 actions: discrete
 name: Breakout
@@ -21,6 +23,8 @@ budget:
     total_frames: 5000000
     init_random_frames: 5000
     buffer_size: 100000
+    batch_size: 32
+    updates_per_batch: 4   # one per frame (collector.frames_per_batch=4)
     eps_decay_frames: 100000
     target_update_every: 1000
     log_every: 10000
