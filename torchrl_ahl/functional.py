@@ -57,20 +57,22 @@ def bin_centres(edges: Tensor) -> Tensor:
     return 0.5 * (edges[..., 1:] + edges[..., :-1])
 
 
-def _compute_dtype(*tensors: Tensor) -> torch.dtype:
+def _promoted(*tensors: Tensor) -> torch.dtype:
     dtype = tensors[0].dtype
     for t in tensors[1:]:
         dtype = torch.promote_types(dtype, t.dtype)
+    return dtype
+
+
+def _compute_dtype(*tensors: Tensor) -> torch.dtype:
     # half precision has too little range for the Gaussian tails
-    return torch.promote_types(dtype, torch.float32)
+    return torch.promote_types(_promoted(*tensors), torch.float32)
 
 
 def _out_dtype(*tensors: Tensor) -> torch.dtype:
     """The promoted dtype of ``tensors``, or the default float dtype if that is not a float
     (integer targets and edges give probabilities, not integers)."""
-    dtype = tensors[0].dtype
-    for t in tensors[1:]:
-        dtype = torch.promote_types(dtype, t.dtype)
+    dtype = _promoted(*tensors)
     return dtype if dtype.is_floating_point else torch.get_default_dtype()
 
 
