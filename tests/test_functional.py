@@ -10,6 +10,7 @@ import torch
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.stats import norm
+from torch import Tensor
 
 from torchrl_ahl import functional as F
 
@@ -386,3 +387,45 @@ def test_invalid_scalar_arguments_are_refused(call, message):
     # Python numbers are checked (for free); tensors are not (that would sync with the device)
     with pytest.raises(ValueError, match=message.replace("(", r"\(")):
         call()
+
+
+def test_float32_edge_clip_keeps_tails_normal_and_moves_nothing_representable():
+    """Float32 standardised edges are clipped at ``_z_max(float32)``: there ``erfc(z)`` and
+    ``exp(-z^2)`` (the tails and densities of the encoding and of the support's gradients) are
+    still normal floats, whose CPU kernels take the fast path, and a clipped edge moves a bin's
+    mass relative to the smallest normaliser the encoding meets (a target 8 sigmas out, nearest
+    edge at 8 / sqrt(2)) by less than float32's rounding. Float64 keeps the wider clip."""
+    zmax = F._z_max(torch.float32)
+    z = torch.tensor(zmax, dtype=torch.float32)
+    tiny = torch.finfo(torch.float32).tiny
+    assert torch.erfc(z).item() >= tiny and torch.exp(-z * z).item() >= tiny
+    smallest_normaliser = math.erfc(F._FAR_SIGMAS / math.sqrt(2.0))
+    assert math.erfc(zmax) / smallest_normaliser < torch.finfo(torch.float32).eps / 2
+    assert F._z_max(torch.float64) == F._Z_MAX > zmax
+
+
+@pytest.mark.parametrize("sigmas_out", [-7.9, -5.0, 0.0, 3.0, 6.5, 7.9])
+@pytest.mark.parametrize("num_bins", [51, 101])
+def test_float32_encoding_is_that_of_the_wide_clip(monkeypatch, sigmas_out, num_bins):
+    """Targets from inside the support to just under 8 sigmas beyond an end (where the
+    normaliser ``Z`` is about 1e-15 and every probability is a ratio of tails): the float32
+    encoding with the float32 clip equals the one with float64's wider clip to one float32 ulp
+    of the largest probability, from the midpoint formula and from the general one."""
+    ratio, lo, hi = 0.75, -10.0, 10.0
+    sigma = ratio * (hi - lo) / num_bins
+    y = 1.234 if sigmas_out == 0.0 else (hi if sigmas_out > 0 else lo) + sigmas_out * sigma
+    target = torch.tensor(y, dtype=torch.float32)
+    edges = torch.linspace(lo, hi, num_bins + 1)
+
+    def both() -> list[Tensor]:
+        return [
+            F.hl_gauss_probs_uniform(target, lo, hi, num_bins, ratio),
+            F.hl_gauss_probs(target, edges, sigma),
+        ]
+
+    got = both()
+    monkeypatch.setattr(F, "_Z_MAX_F32", F._Z_MAX)
+    for new, wide in zip(got, both(), strict=True):
+        assert new.dtype == torch.float32
+        ulp = torch.finfo(torch.float32).eps * wide.max().item()
+        torch.testing.assert_close(new, wide, rtol=0.0, atol=ulp)

@@ -50,6 +50,19 @@ _SQRT2 = math.sqrt(2.0)
 # sigma_ratio 2.) In float32 the tails of the farthest edges underflow to 0 through at most one
 # subnormal per row, which the recipes flush.
 _Z_MAX = 6.0 + _FAR_SIGMAS / _SQRT2
+# In float32 the clip is tighter, at 9: there exp(-z^2) (6.6e-36) and erfc(z) (4.1e-37) are still
+# normal floats, while beyond 9.35 and 9.19 they underflow (below 1.2e-38), and PyTorch's CPU
+# kernels of both take a path 5 to 15 times slower for every such element (most edges of an
+# inside target with 51 bins: an encoding's erfc cost 97 us instead of 20 on 256 targets). The
+# result is unchanged to float32 rounding: the clip moves a bin's mass relative to the smallest
+# normaliser (erfc(5.66), a target 8 sigmas out) by at most erfc(9) / erfc(5.66) = 3e-22, and
+# erfc(11.66) rounds to 0 in float32 anyway.
+_Z_MAX_F32 = 9.0
+
+
+def _z_max(dtype: torch.dtype) -> float:
+    """Where standardised edges of a ``dtype`` computation are clipped (see ``_Z_MAX_F32``)."""
+    return _Z_MAX if dtype == torch.float64 else _Z_MAX_F32
 
 
 def bin_centres(edges: Tensor) -> Tensor:
@@ -138,13 +151,16 @@ def gaussian_bin_mass(z: Tensor) -> Tensor:
     ``1 - erf``), so it keeps its relative precision far into the tails. Edges further than
     11.66 from the mean (16.5 sigmas) are clipped there: 8.5 sigmas beyond the nearest edge of
     a target at most 8 sigmas outside, where a bin's mass relative to that edge's tail (the
-    normaliser ``Z`` of such a target) is below 1e-46.
+    normaliser ``Z`` of such a target) is below 1e-46. In float32 the clip is at 9 (12.7
+    sigmas), where that relative mass is below 3e-22 and the tails are still normal floats
+    (underflowing ones make the CPU's ``erfc`` several times slower).
     """
-    return _bin_mass_of_clamped(z.clamp(-_Z_MAX, _Z_MAX))
+    zmax = _z_max(z.dtype)
+    return _bin_mass_of_clamped(z.clamp(-zmax, zmax))
 
 
 def _bin_mass_of_clamped(z: Tensor) -> Tensor:
-    """:func:`gaussian_bin_mass` of edges already clamped to ``+-_Z_MAX``."""
+    """:func:`gaussian_bin_mass` of edges already clamped to ``+-_z_max(z.dtype)``."""
     # ``side`` is +1 on edges at or above the mean, -1 below; a constant, so that
     # erfc(side * z) = erfc(|z|) has the derivative of the tail on the edge's side, right at
     # z == 0 too (a target on an edge). With it twice the CDF at each edge is

@@ -688,7 +688,8 @@ class AdaptiveSupport(IntervalSupport):
             clipped = t.clamp(-t_max, t_max)
             # z_j = k (u_j - t): one sub with alpha, not a mul and a sub
             z = torch.sub(self._constant("_scaled_edges", t.dtype), clipped.unsqueeze(-1), alpha=k)
-            z = z.clamp(-F._Z_MAX, F._Z_MAX)
+            zmax = F._z_max(z.dtype)  # exp(-z^2) below stays a normal float: fast on CPUs
+            z = z.clamp(-zmax, zmax)
             # sum_i M_i v_i and Z, then sum_i v_i dM_i/dt and dZ/dt: matrix-vector products
             # (on these sizes cheaper than one matmul by a 2-column matrix and its unbind)
             mass = F._bin_mass_of_clamped(z)
@@ -1325,7 +1326,8 @@ class DySELSupport(IntervalSupport):
             mass = 0.5 * F.gaussian_bin_mass(z / math.sqrt(2.0))
             total = mass.sum(-1, keepdim=True)
             probs = mass / total
-            pdf = _normal_pdf(z.clamp(-F._Z_MAX * math.sqrt(2.0), F._Z_MAX * math.sqrt(2.0)))
+            reach = F._z_max(z.dtype) * math.sqrt(2.0)  # pdf stays a normal float: fast
+            pdf = _normal_pdf(z.clamp(-reach, reach))
             d_mass = pdf[:, 1:] - pdf[:, :-1]
             d_probs = (d_mass - probs * (pdf[:, -1:] - pdf[:, :1])) / total
             d_ce = -(log_q * d_probs).sum(-1)
