@@ -98,9 +98,9 @@ class GracefulExit:
     limit, and submitit's handler requeues the job and exits at once) into a flag the loop
     checks, so that the run writes a checkpoint first. :meth:`finish`, called after it, puts
     the previous handlers back and hands the caught signal to the one that was there before
-    (submitit's: the job is requeued and resumes from that checkpoint); with the default
-    handler the run just returns. SIGKILL cannot be caught: the run then resumes from the
-    previous checkpoint."""
+    (submitit's: the job is requeued and resumes from that checkpoint); in place of the default
+    handler it ends the process with status 0. SIGKILL cannot be caught: the run then resumes
+    from the previous checkpoint."""
 
     #: seconds a run may take to finish after a caught signal before :meth:`_stuck` acts
     #: (under SLURM's default KillWait of 30 s, after which SIGKILL follows)
@@ -171,10 +171,18 @@ class GracefulExit:
 
     def finish(self) -> None:
         """Put the previous handlers back; then, if a signal was caught, call the handler that
-        was installed for it before (e.g. submitit's requeue, which exits)."""
+        was installed for it before (e.g. submitit's requeue, which exits). Where that was the
+        default handler (which would have ended the process), end it now with status 0, the
+        checkpoint written: a sweep on Hydra's basic launcher stops there instead of starting
+        its next job (one signal per job had to stop it)."""
         previous = self._previous.get(self.signum)
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
         self._previous = {}
-        if self.requested and callable(previous):
+        if not self.requested:
+            return
+        if callable(previous):
             previous(self.signum, None)
+        elif previous == signal.SIG_DFL:
+            print(f"{self.name}: stopping the process (and any sweep it runs)", flush=True)
+            raise SystemExit(0)

@@ -263,6 +263,57 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     )
     collector.set_seed(int(cfg.seed) + frames)
     exit_flag = GracefulExit()
+    try:
+        return _loop(
+            cfg,
+            algo,
+            agent,
+            collector,
+            eval_env,
+            buffer,
+            reward_scaling,
+            checkpointer,
+            logger,
+            exit_flag=exit_flag,
+            frames=frames,
+            updates=updates,
+            b=b,
+            device=device,
+        )
+    except (Exception, KeyboardInterrupt):
+        # an error (or Ctrl-C) in the loop: the workers and the environment are shut down and
+        # the signal handlers put back before it propagates (a caught signal is not handed on:
+        # the run failed, there is no checkpoint of this moment to requeue from)
+        for close in (collector.shutdown, eval_env.close):
+            try:
+                close()
+            except Exception as error:  # noqa: BLE001 - the loop's error is the one to raise
+                print(f"closing after an error: {type(error).__name__}: {error}", flush=True)
+        exit_flag.requested = False
+        exit_flag.finish()
+        raise
+
+
+def _loop(
+    cfg,
+    algo,
+    agent,
+    collector,
+    eval_env,
+    buffer,
+    reward_scaling,
+    checkpointer,
+    logger,
+    *,
+    exit_flag: GracefulExit,
+    frames: int,
+    updates: int,
+    b,
+    device,
+) -> dict[str, float]:
+    """The loop of :func:`train` over the collector's batches, from ``frames`` on."""
+    total = int(cfg.collector.total_frames)
+    init_random_frames = int(cfg.collector.init_random_frames)
     throughput = Throughput()
     throughput(frames, updates)
     support = getattr(agent.loss, "support", None)

@@ -3,6 +3,7 @@ memory-mapped on disk under the run directory."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 from omegaconf import DictConfig
@@ -27,7 +28,11 @@ def make_replay_buffer(cfg: DictConfig, run_dir: Path) -> TensorDictReplayBuffer
     rb_cfg = cfg.replay_buffer
     size = int(rb_cfg.size)
     if rb_cfg.storage == "memmap":
-        storage = LazyMemmapStorage(size, scratch_dir=str(run_dir / "buffer"), device="cpu")
+        # the scratch files of an earlier start of this run (killed, or resumed: a checkpoint
+        # holds its own copy of the buffer) are stale, and TorchRL refuses to map over them
+        scratch = run_dir / "buffer"
+        shutil.rmtree(scratch, ignore_errors=True)
+        storage = LazyMemmapStorage(size, scratch_dir=str(scratch), device="cpu", existsok=True)
     elif rb_cfg.storage == "tensor":
         storage = LazyTensorStorage(size, device="cpu")
     else:

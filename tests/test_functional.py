@@ -201,6 +201,53 @@ def test_expected_value_and_symlog():
     assert F.symlog(torch.tensor(math.e - 1)).item() == pytest.approx(1.0)
 
 
+def test_symlog_and_symexp_have_their_derivatives_at_zero_too():
+    """``d symlog / dx = 1 / (1 + |x|)`` and ``d symexp / dx = exp(|x|)``, at 0 and -0.0 too
+    (1, where ``sign(x) f(|x|)`` differentiated by autograd gives 0); values keep the sign of
+    zero and NaN, and infinities map to themselves."""
+    x = torch.tensor([-2.0, -0.0, 0.0, 0.5, 3.0], dtype=torch.float64, requires_grad=True)
+    (grad,) = torch.autograd.grad(F.symlog(x).sum(), x)
+    torch.testing.assert_close(grad, 1.0 / (1.0 + x.detach().abs()))
+    (grad,) = torch.autograd.grad(F.symexp(x).sum(), x)
+    torch.testing.assert_close(grad, x.detach().abs().exp())
+    special = torch.tensor([-0.0, float("inf"), -float("inf"), float("nan")])
+    for f in (F.symlog, F.symexp):
+        out = f(special)
+        assert math.copysign(1.0, out[0].item()) == -1.0 and out[0].item() == 0.0
+        assert out[1].item() == math.inf and out[2].item() == -math.inf and out[3].isnan()
+
+
+def test_a_symlog_critic_decoding_zero_passes_gradients_to_its_logits():
+    """Equal logits on a symmetric symlog support decode to exactly 0; the gradient of the
+    decoded value is still ``symexp'(0) * p_i (c_i - E) = c_i / m`` (it was 0 everywhere)."""
+    from torchrl_ahl import FixedSupport
+
+    support = FixedSupport(-3.0, 3.0, 4, symlog=True)
+    logits = torch.zeros(4, requires_grad=True)
+    value = support.decode(logits)
+    assert value.item() == 0.0
+    (grad,) = torch.autograd.grad(value, logits)
+    torch.testing.assert_close(grad, support.centres / 4)
+
+
+def test_matrix_vector_paths_promote_mixed_dtypes_like_the_broadcast_ones():
+    """One 1-D support for every row (a matrix-vector product, which does not promote) gives
+    what the elementwise form gives for the same inputs in both dtype orders."""
+    logits = torch.randn(3, 5)
+    for probs, centres in (
+        (logits, torch.linspace(-1.0, 1.0, 5, dtype=torch.float64)),
+        (logits.double(), torch.linspace(-1.0, 1.0, 5)),
+    ):
+        expected = (torch.softmax(probs, -1) * centres.expand(3, 5)).sum(-1)
+        got = F.expected_value(probs, centres)
+        assert got.dtype == torch.float64
+        torch.testing.assert_close(got, expected)
+        p = torch.softmax(probs, -1)
+        target = torch.zeros(3)
+        expected = (p * centres.expand(3, 5)).sum(-1) - target
+        torch.testing.assert_close(F.projection_error(p, centres, target), expected)
+
+
 def test_encoding_compiles_fullgraph():
     compiled = torch.compile(F.hl_gauss_probs, fullgraph=True, dynamic=False)
     targets = torch.tensor([-3.0, 0.1, 2.0, 1e6])
@@ -317,8 +364,9 @@ def test_finite_checks_match_torch_isfinite(dtype):
 @pytest.mark.parametrize(("num_bins", "ratio"), [(11, 5.0), (51, 2.0), (51, 0.75), (101, 3.0)])
 @pytest.mark.parametrize("sigmas_out", [6.5, 7.5, 7.99])
 @pytest.mark.parametrize("side", [-1.0, 1.0])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_targets_up_to_8_sigmas_outside_keep_their_whole_histogram(
-    num_bins, ratio, sigmas_out, side
+    num_bins, ratio, sigmas_out, side, dtype
 ):
     """Up to 8 sigmas outside the support the encoding is the exact formula's, the far bins
     included. There Z is itself a tail (1e-15), so a bin's share is a ratio of tails: the
@@ -333,8 +381,26 @@ def test_targets_up_to_8_sigmas_outside_keep_their_whole_histogram(
     tails = [0.5 * math.erfc(side * (y - e) / (math.sqrt(2) * sigma)) for e in edges]
     masses = [abs(tails[j] - tails[j + 1]) for j in range(num_bins)]
     expected = np.array(masses) / sum(masses)
-    got = F.hl_gauss_probs_uniform(torch.tensor(y, dtype=torch.float64), lo, hi, num_bins, ratio)
-    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-9, atol=1e-15)
+    if dtype == torch.float64:
+        got = F.hl_gauss_probs_uniform(torch.tensor(y, dtype=dtype), lo, hi, num_bins, ratio)
+        np.testing.assert_allclose(got.numpy(), expected, rtol=1e-9, atol=1e-15)
+        return
+    # float32, on the float32 target, every probability to a relative bound from the roundings:
+    # the standardised edges z_j = z_c + g_j are off by dz <= 4 eps reach (as in the test of
+    # equal bins above; reach = m / (2 sqrt(2) r) + 5.7), a tail erfc(z) moves relatively by
+    # at most (2 z + 1) dz <= 19 dz for z <= _z_max(float32) = 9, plus 2 ulps of its own; a
+    # bin's mass (two tails) and its share of Z each at most double that. Bins beyond the
+    # float32 clip hold less than erfc(9) / erfc(5.66) of Z (the absolute tolerance).
+    y = float(np.float32(y))
+    tails = [0.5 * math.erfc(side * (y - e) / (math.sqrt(2) * sigma)) for e in edges]
+    masses = [abs(tails[j] - tails[j + 1]) for j in range(num_bins)]
+    expected = np.array(masses) / sum(masses)
+    got = F.hl_gauss_probs_uniform(torch.tensor(y, dtype=dtype), lo, hi, num_bins, ratio)
+    eps = float(np.finfo(np.float32).eps)
+    reach = num_bins / (2 * math.sqrt(2) * ratio) + 5.7
+    rtol = 4 * (19 * 4 * eps * reach + 2 * eps)
+    atol = math.erfc(F._z_max(dtype)) / math.erfc(F._FAR_SIGMAS / math.sqrt(2))
+    np.testing.assert_allclose(got.double().numpy(), expected, rtol=rtol, atol=atol)
 
 
 def test_float_ends_of_a_float64_target_are_made_in_float64():

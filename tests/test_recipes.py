@@ -177,6 +177,22 @@ def test_a_run_without_its_buffer_in_the_checkpoint_refills_it_and_resumes(tmp_p
     assert second["train/updates"] - first["train/updates"] == (100 - 16) // 4 + 1
 
 
+@pytest.mark.parametrize("save_buffer", ["true", "false"])
+def test_a_memmap_buffer_run_resumes_and_restarts(save_buffer, tmp_path):
+    """``replay_buffer.storage=memmap`` (Atari's paper default): relaunching a run, to resume
+    it or to restart one killed before its first checkpoint, maps its buffer over the scratch
+    files the earlier start left (TorchRL refused: "step_count.memmap already exists")."""
+    options = ("replay_buffer.storage=memmap", f"checkpoint.save_buffer={save_buffer}")
+    first = train(tiny("dqn", tmp_path, *options), "dqn", dqn.build)
+    assert first["frames"] == 200 and (tmp_path / "buffer").is_dir()
+    longer = tiny("dqn", tmp_path, *options, "collector.total_frames=300")
+    assert train(longer, "dqn", dqn.build)["frames"] == 300
+    shutil.rmtree(tmp_path / "checkpoints")  # a start killed before its first checkpoint
+    for log in tmp_path.rglob("*.csv"):
+        log.unlink()
+    assert train(longer, "dqn", dqn.build)["frames"] == 300
+
+
 INVALID = [
     ("sac", "loss=c51", "loss=c51 is not available in the sac recipe; valid choices: mse,"),
     ("td3", "loss=c51", "valid choices: mse, hl_gauss, ahl_gauss"),
@@ -433,6 +449,47 @@ def test_a_signal_to_the_whole_process_group_still_checkpoints_and_exits_cleanly
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert f"at {saved} frames" in resumed.stdout
     assert (tmp_path / "checkpoints" / "latest").read_text().strip() == "frames_000000001600"
+
+
+def test_sigterm_stops_a_basic_launcher_sweep_after_its_checkpoint(tmp_path):
+    """Hydra's default launcher runs a sweep's jobs one after the other in one process: a
+    SIGTERM checkpoints the running job and ends the process with 0; the next job never
+    starts (it used to, one signal per job)."""
+    command = [
+        *recipe("dqn"), "-m", "seed=0,1", f"hydra.sweep.dir={tmp_path}",
+        "collector.total_frames=4000", "collector.init_random_frames=200",
+        "env.budget.cpu.checkpoint_every=500", "env.budget.cpu.log_every=500",
+        "env.budget.cpu.eval_every=100000", "logger.progress=false", "logger.eval_episodes=1",
+        "network.hidden=[32]",
+    ]
+    proc = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV, cwd=ROOT
+    )
+    first = tmp_path / "CartPole-v1" / "ahl_gauss" / "seed0"
+    _wait_for_checkpoint(first, proc, 500, timeout=600)
+    proc.send_signal(signal.SIGTERM)
+    output = proc.communicate(timeout=300)[0]
+    assert proc.returncode == 0, output[-3000:]
+    saved = int((first / "checkpoints" / "latest").read_text().strip().split("_")[1])
+    assert f"SIGTERM: checkpoint written at {saved} frames" in output and saved < 4000
+    assert not (tmp_path / "CartPole-v1" / "ahl_gauss" / "seed1").exists(), output[-3000:]
+
+
+def test_an_error_in_the_loop_puts_the_signal_handlers_back(monkeypatch, tmp_path):
+    """An exception while training propagates after the collector is shut down and the
+    loop's SIGTERM handler removed (it stayed installed: a later SIGTERM to the process that
+    called train was swallowed)."""
+    import recipes.loop as loop
+
+    before = signal.getsignal(signal.SIGTERM)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("an update that fails")
+
+    monkeypatch.setattr(loop, "learn", broken)
+    with pytest.raises(RuntimeError, match="an update that fails"):
+        train(tiny("dqn", tmp_path), "dqn", dqn.build)
+    assert signal.getsignal(signal.SIGTERM) is before
 
 
 def composed(algo: str, *overrides: str):

@@ -448,6 +448,30 @@ def test_a_half_precision_cast_keeps_the_support_in_float32(name, cast):
         assert torch.equal(cast_one.state_dict()[key], value), key
 
 
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_targets_of_another_dtype_update_the_support_as_cast_ones(name):
+    """Float64 targets (float64 rewards make them) for a float32 support, and float32 targets
+    for a float64 one: every strategy adapts, its state keeps its dtype, and float32 targets
+    move a float64 support exactly as the same targets cast to float64 (the cast is exact)."""
+    pairs = ((torch.float32, torch.float64), (torch.float64, torch.float32))
+    for support_dtype, target_dtype in pairs:
+        support = STRATEGIES[name]().to(support_dtype)
+        cast = STRATEGIES[name]().to(support_dtype)
+        dtypes = {k: v.dtype for k, v in support.state_dict().items()}
+        gen = torch.Generator().manual_seed(0)
+        for _ in range(20):
+            target = torch.randn(64, generator=gen, dtype=torch.float64) * 50 + 5
+            reward = torch.randn(64, generator=gen, dtype=torch.float64) * 2
+            target, reward = target.to(target_dtype), reward.to(target_dtype)
+            support.update(target, reward)
+            cast.update(target.to(support_dtype), reward.to(support_dtype))
+        assert {k: v.dtype for k, v in support.state_dict().items()} == dtypes
+        assert support.num_skipped_updates.item() == 0
+        if support_dtype == torch.float64:
+            for key, value in cast.state_dict().items():
+                assert torch.equal(support.state_dict()[key], value), key
+
+
 def test_dtype_casts_leave_the_constants_exact():
     # the float64 constants and their float32 copies keep their dtypes and values through any
     # sequence of casts; the interval follows float32 <-> float64 casts

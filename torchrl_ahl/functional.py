@@ -17,6 +17,7 @@ Scalable Deep RL"):
 from __future__ import annotations
 
 import math
+import operator
 
 import torch
 from torch import Tensor
@@ -37,8 +38,9 @@ __all__ = [
 ]
 
 # A target further than this many sigmas outside the support is encoded as if it were exactly
-# this far out. There the edge bin already holds all but about exp(-8 / sigma_ratio) of the mass
-# (the exact formula's limit is all of it: 2e-5 short at the default ratio 0.75).
+# this far out. There the edge bin already holds all but about
+# exp(-8 / sigma_ratio - 1 / (2 sigma_ratio^2)) of the mass (the exact formula's limit is all of
+# it: 8e-6 short at the default ratio 0.75).
 _FAR_SIGMAS = 8.0
 _SQRT2 = math.sqrt(2.0)
 # Standardised edges z = (l - y) / (sqrt(2) sigma) are clipped to +-_Z_MAX = 11.66: 8.5 sigmas
@@ -89,6 +91,15 @@ def _out_dtype(*tensors: Tensor) -> torch.dtype:
     return dtype if dtype.is_floating_point else torch.get_default_dtype()
 
 
+def _same_dtype(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """``a`` and ``b`` in their promoted dtype (a matrix product does not promote; the
+    elementwise ops it replaces do). No op when they already agree: the hot path's case."""
+    if a.dtype == b.dtype:
+        return a, b
+    dtype = torch.promote_types(a.dtype, b.dtype)
+    return a.to(dtype), b.to(dtype)
+
+
 def _check_positive(name: str, value: object) -> None:
     """A Python number (not a tensor: that would sync with the device) must be finite and > 0."""
     if isinstance(value, (int, float)) and not 0.0 < float(value) < math.inf:
@@ -134,7 +145,7 @@ def hl_gauss_probs(target: Tensor, edges: Tensor, sigma: Tensor | float) -> Tens
     y = torch.minimum(torch.maximum(y, edges[..., :1] - far), edges[..., -1:] + far)
     z = (edges - y) / (_SQRT2 * sigma)
     # with bins a few ulps wide (float32 at large values) rounding can leave the clipped target
-    # beyond the 8.5-sigma clip of every edge, where all masses round to 0 and 0 / 0 follows:
+    # beyond the clip of every edge (``_z_max``), where all masses round to 0 and 0 / 0 follows:
     # shift z so that the nearest edge is at most _FAR_SIGMAS away, as the clip intends (a no-op
     # for every target the clip leaves exact)
     z_far = _FAR_SIGMAS / _SQRT2
@@ -292,6 +303,7 @@ def expected_value(logits: Tensor, centres: Tensor) -> Tensor:
     """
     probs = torch.softmax(logits, dim=-1)
     if centres.ndim == 1:  # one support for all: a matrix-vector product, cheaper both ways
+        probs, centres = _same_dtype(probs, centres)
         return probs @ centres
     return (probs * centres).sum(-1)
 
@@ -303,7 +315,10 @@ def projection_error(probs: Tensor, centres: Tensor, target: Tensor) -> Tensor:
     (AHL-Gaussian paper, section 3: the TD error of the decoded critic is bounded by the
     cross-entropy plus ``E[eps^2]``).
     """
-    represented = probs @ centres if centres.ndim == 1 else (probs * centres).sum(-1)
+    if centres.ndim == 1:  # a matrix-vector product, as in expected_value
+        represented = operator.matmul(*_same_dtype(probs, centres))
+    else:
+        represented = (probs * centres).sum(-1)
     return represented - target
 
 
@@ -330,14 +345,26 @@ def outside_mass(target: Tensor, lower: Tensor, upper: Tensor, scale: Tensor | f
     return (0.5 * tails).to(out_dtype)
 
 
+def _side(x: Tensor) -> Tensor:
+    """``+-1`` with the sign bit of ``x`` (``-1`` at ``-0.0``), a constant for autograd: with it
+    ``side * f(side * x)`` is ``sign(x) f(|x|)`` with the one-sided derivative ``f'(|x|)`` at 0
+    too (``sign`` and ``abs`` both have derivative 0 there)."""
+    return torch.copysign(torch.ones((), dtype=x.dtype, device=x.device), x).detach()
+
+
 def symlog(x: Tensor) -> Tensor:
-    """``sign(x) * log(1 + |x|)`` (Hafner et al. 2023, DreamerV3)."""
-    return torch.sign(x) * torch.log1p(x.abs())
+    """``sign(x) * log(1 + |x|)`` (Hafner et al. 2023, DreamerV3), with its derivative
+    ``1 / (1 + |x|)`` everywhere, at 0 too (where ``sign`` and ``abs`` would both give 0)."""
+    side = _side(x)
+    return side * torch.log1p(side * x)
 
 
 def symexp(x: Tensor) -> Tensor:
-    """Inverse of :func:`symlog`: ``sign(x) * (exp(|x|) - 1)``."""
-    return torch.sign(x) * torch.expm1(x.abs())
+    """Inverse of :func:`symlog`: ``sign(x) * (exp(|x|) - 1)``, with its derivative
+    ``exp(|x|)`` everywhere, at 0 too (1: a critic decoding exactly 0 on a symmetric symlog
+    support still passes gradients to its logits)."""
+    side = _side(x)
+    return side * torch.expm1(side * x)
 
 
 def _finite(x: Tensor) -> Tensor:

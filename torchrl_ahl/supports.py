@@ -381,6 +381,13 @@ class Support(nn.Module):
                 logits = torch.nan_to_num(logits, nan=0.0, posinf=0.0, neginf=0.0)
             target = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0)
             self.num_skipped_updates.add_(~finite)
+            # computed in at least the interval's dtype: a 0-dim interval does not promote the
+            # targets (float32 targets would move a float64 support in float32 arithmetic)
+            wide = self._bounds()[0].dtype
+            if target.dtype != wide:
+                target = target.to(torch.promote_types(target.dtype, wide))
+            if reward is not None and reward.dtype != wide:
+                reward = reward.to(torch.promote_types(reward.dtype, wide))
         self._update(self._to_space(target), reward, finite, logits)
 
     def _update(
@@ -732,7 +739,8 @@ class AdaptiveSupport(IntervalSupport):
             step = grad.clamp(-self.max_grad, self.max_grad) * -self.lr
             half = half * torch.exp(step)
             if self.track_centre:
-                centre = torch.lerp(centre, target.mean(), self.centre_momentum)
+                # (in the interval's dtype: lerp takes one dtype, and targets may come in another)
+                centre = torch.lerp(centre, target.mean().to(centre.dtype), self.centre_momentum)
             accept = accept & self._set_centred(centre, half, accept)
             self.num_updates.add_(accept)
 
@@ -922,6 +930,9 @@ class RunningStatsSupport(IntervalSupport):
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
         with torch.no_grad():
+            # the moments in the statistics' own dtype (lerp takes one dtype; float64 rewards
+            # make float64 targets for a float32 support)
+            target = target.to(self.target_mean.dtype)
             weight = torch.where(self.initialised, self.momentum, 1.0).to(target.dtype)
             batch_mean = target.mean()
             batch_var = (target - batch_mean).pow(2).mean()
