@@ -264,7 +264,7 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     collector.set_seed(int(cfg.seed) + frames)
     exit_flag = GracefulExit()
     try:
-        return _loop(
+        run = _Run(
             cfg,
             algo,
             agent,
@@ -274,12 +274,10 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
             reward_scaling,
             checkpointer,
             logger,
-            exit_flag=exit_flag,
-            frames=frames,
-            updates=updates,
-            b=b,
-            device=device,
+            b,
+            device,
         )
+        return _loop(run, exit_flag, frames, updates)
     except (Exception, KeyboardInterrupt):
         # an error (or Ctrl-C) in the loop: the workers and the environment are shut down and
         # the signal handlers put back before it propagates (a caught signal is not handed on:
@@ -294,24 +292,34 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
         raise
 
 
-def _loop(
-    cfg,
-    algo,
-    agent,
-    collector,
-    eval_env,
-    buffer,
-    reward_scaling,
-    checkpointer,
-    logger,
-    *,
-    exit_flag: GracefulExit,
-    frames: int,
-    updates: int,
-    b,
-    device,
-) -> dict[str, float]:
+@dataclass
+class _Run:
+    """What :func:`train` built for the loop."""
+
+    cfg: DictConfig
+    algo: str
+    agent: Any
+    collector: Any
+    eval_env: Any
+    buffer: Any
+    reward_scaling: Any
+    checkpointer: Checkpointer
+    logger: Any
+    b: Any
+    device: Any
+
+
+def _loop(run: _Run, exit_flag: GracefulExit, frames: int, updates: int) -> dict[str, float]:
     """The loop of :func:`train` over the collector's batches, from ``frames`` on."""
+    cfg, algo, agent, collector, eval_env = (
+        run.cfg,
+        run.algo,
+        run.agent,
+        run.collector,
+        run.eval_env,
+    )
+    buffer, reward_scaling, checkpointer = run.buffer, run.reward_scaling, run.checkpointer
+    logger, b, device = run.logger, run.b, run.device
     total = int(cfg.collector.total_frames)
     init_random_frames = int(cfg.collector.init_random_frames)
     throughput = Throughput()
