@@ -22,12 +22,24 @@ Step = Callable[[TensorDictBase], TensorDictBase]
 
 
 def check_compile(cfg: DictConfig, device: torch.device) -> None:
-    """Reject ``compile.cudagraphs=true`` where no CUDA device runs the update.
+    """Reject an unknown ``compile.mode`` (the update compiles only after the first batches:
+    the error came after ``init_random_frames`` frames of collection), and
+    ``compile.cudagraphs=true`` where no CUDA device runs the update.
 
     Raises:
-        ValueError: naming ``compile.cudagraphs`` and what it needs (``device=cuda`` on a machine
-            with CUDA).
+        ValueError: naming ``compile.mode`` and torch's modes, or ``compile.cudagraphs`` and
+            what it needs (``device=cuda`` on a machine with CUDA).
     """
+    mode = cfg.compile.get("mode")
+    if mode:
+        import torch._inductor as inductor  # torch.compile's documented list of modes
+
+        modes = tuple(inductor.list_mode_options())
+        if mode not in modes:
+            raise ValueError(
+                f"compile.mode={mode} is unknown; valid choices: {', '.join(modes)} (or null: "
+                "TorchRL's default for the device)"
+            )
     if not cfg.compile.get("cudagraphs", False):
         return
     if device.type != "cuda" or not torch.cuda.is_available():

@@ -62,7 +62,7 @@ def check_config(cfg: DictConfig, algo: str) -> None:
         raise ValueError(f"preset={cfg.preset} is unknown; valid choices: {', '.join(PRESETS)}")
     check_collector(cfg)
     check_schedules(cfg, algo)
-    check_compile(cfg, resolve_device(cfg.device))
+    check_compile(cfg, check_device(cfg.device))
 
 
 #: the choices of the settings built after the environments (checked before them)
@@ -101,10 +101,6 @@ def check_schedules(cfg: DictConfig, algo: str) -> None:
         eps = cfg.dqn.get("eval_eps", 0.0)
         if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 <= eps < 1.0:
             raise ValueError(f"dqn.eval_eps={eps} must be a number in [0, 1)")
-    if int(cfg.collector.init_random_frames) < 0:
-        raise ValueError(
-            f"collector.init_random_frames={cfg.collector.init_random_frames} must be 0 or more"
-        )
     total, frames = int(cfg.collector.total_frames), int(cfg.collector.frames_per_batch)
     if total % frames:
         below, above = total // frames * frames, -(-total // frames) * frames
@@ -132,11 +128,19 @@ def check_collector(cfg: DictConfig) -> None:
             ``collector.env_batching`` or ``collector.frames_per_batch`` and the accepted values.
     """
     c = cfg.collector
+    # whole numbers only: int() truncated optim.updates_per_batch=0.5 to 0 (a run that never
+    # updates) and 1.5 to 1
+    for key, value, minimum in (
+        ("collector.num_envs", c.get("num_envs", 1), 1),
+        ("collector.num_workers", c.num_workers, 1),
+        ("collector.frames_per_batch", c.frames_per_batch, 1),
+        ("collector.init_random_frames", c.init_random_frames, 0),
+        ("optim.updates_per_batch", cfg.optim.updates_per_batch, 0),
+        ("optim.batch_size", cfg.optim.batch_size, 1),
+        ("replay_buffer.size", cfg.replay_buffer.size, 1),
+    ):
+        _check_integer(key, value, minimum)
     envs, workers = int(c.get("num_envs", 1)), int(c.num_workers)
-    if envs < 1:
-        raise ValueError(f"collector.num_envs={envs} must be a positive integer")
-    if workers < 1:
-        raise ValueError(f"collector.num_workers={workers} must be a positive integer")
     batching = c.get("env_batching", "parallel")
     if batching not in ENV_BATCHING:
         raise ValueError(
@@ -151,14 +155,52 @@ def check_collector(cfg: DictConfig) -> None:
             f"so that every environment adds the same number of frames to each batch; e.g. "
             f"collector.frames_per_batch={envs * workers * max(1, -(-frames // (envs * workers)))}"
         )
-    if int(cfg.optim.updates_per_batch) < 0:
-        raise ValueError(f"optim.updates_per_batch={cfg.optim.updates_per_batch} must be 0 or more")
     size, batch = int(cfg.replay_buffer.size), int(cfg.optim.batch_size)
     if size < batch:
         raise ValueError(
             f"replay_buffer.size={size} is smaller than optim.batch_size={batch}: the buffer "
             f"never holds a batch and the run would never update; set replay_buffer.size>={batch}"
         )
+
+
+def _check_integer(key: str, value: object, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        accepted = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ValueError(f"{key}={value} must be {accepted}")
+
+
+DEVICES = "auto, cpu, cuda, cuda:<index>"
+
+
+def check_device(name: str) -> torch.device:
+    """The device ``device=name`` names, refused (naming ``device`` and the accepted values)
+    before any work when it is not a device or not present: ``device=cuda`` on a machine
+    without CUDA used to fail only after the run's files were written and its environments
+    built.
+
+    Raises:
+        ValueError: for a name torch does not parse, a device type other than CPU and CUDA, or
+            a CUDA device this machine does not have.
+    """
+    try:
+        device = resolve_device(str(name))
+    except RuntimeError:
+        raise ValueError(f"device={name} is not a device; valid choices: {DEVICES}") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"device={name} is not supported; valid choices: {DEVICES}")
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ValueError(
+                f"device={name} needs CUDA, which this machine does not have: use device=cpu "
+                "or device=auto (CUDA where there is one)"
+            )
+        if device.index is not None and device.index >= count:
+            raise ValueError(
+                f"device={name}: this machine has {count} CUDA device(s), cuda:0 to "
+                f"cuda:{count - 1}"
+            )
+    return device
 
 
 def budget(cfg: DictConfig) -> DictConfig:

@@ -63,6 +63,10 @@ def _atari_base(cfg_env: DictConfig) -> EnvBase:
 def make_env(cfg: DictConfig, *, train: bool, device: torch.device | str = "cpu") -> EnvBase:
     """The environment of ``cfg.env`` with its preprocessing.
 
+    ``env.max_episode_steps`` is the episode's step limit: it replaces Gymnasium's registered
+    one (``gym``, ``minatar``) and shortens the environment's own where that is longer (Atari's
+    108,000 frames, DMControl's 1,000 steps cannot be extended).
+
     Kinds: ``gym`` (CartPole, Pendulum, Gymnasium MuJoCo v5), ``atari`` (ALE through ale-py),
     ``minatar`` (MinAtar through its gymnasium registration), ``dmc`` (DMControl). Training
     environments get the reward transforms (``env.reward_scale``; clipping and end-of-life for
@@ -70,8 +74,11 @@ def make_env(cfg: DictConfig, *, train: bool, device: torch.device | str = "cpu"
     """
     e = cfg.env
     transforms: list = []
+    # Gymnasium's registered time limit replaced by env.max_episode_steps (StepCounter below
+    # could only shorten episodes: Pendulum's 200 steps stayed 200 at max_episode_steps=500)
+    limit = {"max_episode_steps": int(e.max_episode_steps)} if e.get("max_episode_steps") else {}
     if e.kind == "gym":
-        base = GymEnv(e.name, device=device)
+        base = GymEnv(e.name, device=device, **limit)
         transforms += [DoubleToFloat()]
     elif e.kind == "dmc":
         base = DMControlEnv(e.domain, e.task, device=device)
@@ -84,7 +91,9 @@ def make_env(cfg: DictConfig, *, train: bool, device: torch.device | str = "cpu"
         if f"MinAtar/{e.name}-v1" not in gym.registry:
             minatar_gym.register_envs()
         base = GymWrapper(
-            gym.make(f"MinAtar/{e.name}-v1"), categorical_action_encoding=False, device=device
+            gym.make(f"MinAtar/{e.name}-v1", **limit),
+            categorical_action_encoding=False,
+            device=device,
         )
         transforms += [
             DTypeCastTransform(torch.bool, torch.float32, in_keys=["observation"]),

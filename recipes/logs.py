@@ -18,8 +18,9 @@ from torchrl_ahl import DIAGNOSTIC_KEYS, TARGET_KEYS
 def make_logger(cfg: DictConfig, run_dir: Path) -> Logger:
     """TorchRL's logger of ``cfg.logger.backend``, writing under ``run_dir/logs``."""
     kwargs = {}
-    if cfg.logger.backend == "wandb":
-        kwargs = dict(project=cfg.logger.project, config=OmegaConf.to_container(cfg, resolve=True))
+    if cfg.logger.backend == "wandb":  # TorchRL's get_logger forwards wandb_kwargs only
+        config = OmegaConf.to_container(cfg, resolve=True)
+        kwargs = dict(wandb_kwargs=dict(project=cfg.logger.project, config=config))
     return get_logger(
         cfg.logger.backend, logger_name=str(run_dir), experiment_name="logs", **kwargs
     )

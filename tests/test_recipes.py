@@ -226,6 +226,17 @@ INVALID = [
      "replay_buffer.storage=disk is unknown; valid choices: tensor, memmap"),
     ("dqn", "logger.backend=mlflow",
      "logger.backend=mlflow is unknown; valid choices: csv, tensorboard, wandb"),
+    # whole numbers only (int() truncated 0.5 updates per batch to 0: a run that never
+    # updated), a batch of at least one transition, devices and compile modes that exist
+    ("dqn", "optim.updates_per_batch=0.5", "optim.updates_per_batch=0.5 must be an integer >= 0"),
+    ("sac", "collector.frames_per_batch=50.5",
+     "collector.frames_per_batch=50.5 must be a positive integer"),
+    ("dqn", "optim.batch_size=0", "optim.batch_size=0 must be a positive integer"),
+    ("td3", "collector.init_random_frames=-1",
+     "collector.init_random_frames=-1 must be an integer >= 0"),
+    ("dqn", "device=gpu",
+     "device=gpu is not a device; valid choices: auto, cpu, cuda, cuda:<index>"),
+    ("sac", "compile.mode=bogus", "compile.mode=bogus is unknown; valid choices: default,"),
 ]
 
 
@@ -236,6 +247,48 @@ def test_invalid_combinations_fail_before_any_environment(algo, override, messag
         train(cfg, algo, BUILDERS[algo])
     assert message in str(error.value)
     assert not (tmp_path / "run.json").exists()  # nothing ran
+
+
+@pytest.mark.parametrize("steps", [80, 500])
+def test_max_episode_steps_sets_the_episode_length_both_ways(steps, tmp_path):
+    """``env.max_episode_steps`` longer than Gymnasium's registered limit (Pendulum's 200)
+    lengthens episodes (it was ignored), and a shorter one shortens them."""
+    cfg = tiny("sac", tmp_path, f"env.max_episode_steps={steps}")
+    env = make_env(cfg, train=False)
+    rollout = env.rollout(700, break_when_any_done=True)
+    env.close()
+    assert rollout.shape == (steps,) and rollout["next", "truncated"][-1].item()
+
+
+def test_wandb_gets_the_project_and_the_config(monkeypatch, tmp_path):
+    """``logger.backend=wandb`` (wandb is not installed here: TorchRL's WandbLogger is
+    replaced by a stub that records what it is given): ``logger.project`` and the resolved
+    config reach it through TorchRL's ``get_logger`` (they were dropped: it forwards
+    ``wandb_kwargs`` only)."""
+    import torchrl.record.loggers.utils as loggers
+
+    from recipes.logs import make_logger
+
+    seen = {}
+
+    class Stub:
+        def __init__(self, **kwargs):
+            seen.update(kwargs)
+
+    monkeypatch.setattr(loggers, "WandbLogger", Stub)
+    cfg = tiny("sac", tmp_path, "logger.backend=wandb", "logger.project=my-project")
+    make_logger(cfg, tmp_path)
+    assert seen["project"] == "my-project"
+    assert seen["config"]["optim"]["batch_size"] == 16 and seen["config"]["loss"]["name"]
+    assert seen["log_dir"] == str(tmp_path)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_device_cuda_without_cuda_fails_before_any_environment(tmp_path):
+    cfg = tiny("dqn", tmp_path, "device=cuda")
+    with pytest.raises(ValueError, match="device=cuda needs CUDA, which this machine does not"):
+        train(cfg, "dqn", BUILDERS["dqn"])
+    assert not (tmp_path / "run.json").exists()
 
 
 @pytest.mark.parametrize("as_file", [False, True])
