@@ -351,7 +351,7 @@ def main(argv: list[str] | None = None) -> None:
         "--compile",
         action="store_true",
         help="torch.compile every method's update (compiled against compiled; compiling takes "
-        "about 1.5 minutes per method on a 2-core CPU)",
+        "1 to 1.5 minutes per method on a 2-core CPU)",
     )
     args = parser.parse_args(argv)
     if args.threads:

@@ -68,9 +68,14 @@ class Checkpointer:
     def load(self, path: Path, buffer: ReplayBuffer | None = None) -> dict:
         """The state saved in ``path``; fills ``buffer`` when the checkpoint holds one."""
         state = torch.load(path / "state.pt", weights_only=False)
-        if buffer is not None and (path / "buffer").exists():
-            buffer.loads(path / "buffer")
+        if buffer is not None:
+            self.load_buffer(path, buffer)
         return state
+
+    def load_buffer(self, path: Path, buffer: ReplayBuffer) -> None:
+        """Fill ``buffer`` from the checkpoint ``path`` when it holds one."""
+        if (path / "buffer").exists():
+            buffer.loads(path / "buffer")
 
 
 def rng_state() -> dict:

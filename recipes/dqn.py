@@ -6,9 +6,9 @@ and Atari.
     .venv/bin/python -m recipes.dqn env=atari env.name=Pong preset=paper device=cuda
     .venv/bin/python -m recipes.dqn -m seed=0,1,2 loss=mse,hl_gauss,ahl_gauss,c51
 
-Losses (``loss=``): mse (TorchRL's DQNLoss, as MSEDQNLoss), hl_gauss, ahl_gauss, two_hot,
-target_scaled, reward_range, reward_norm, running_stats, c51 (TorchRL's DistributionalDQNLoss,
-as C51DQNLoss).
+Losses (``loss=``, the list is ``recipes.config.LOSSES["dqn"]``): mse (TorchRL's DQNLoss, as
+MSEDQNLoss), hl_gauss, ahl_gauss, two_sided, dysel, two_hot, target_scaled, reward_range,
+reward_norm, running_stats, simba_v2, c51 (TorchRL's DistributionalDQNLoss, as C51DQNLoss).
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
@@ -211,6 +211,15 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     if latest is None and (logged or 0) >= cfg.collector.total_frames > 0:
         print(f"run already complete (its logs end at {logged} frames; no checkpoint)")
         return finished_metrics(run_dir, logged)
+    state = None
+    if latest is not None:
+        # read first, before anything is built or written: a run resumed with other settings
+        # is refused, and a finished one returns without building its environments
+        state = checkpointer.load(latest)
+        check_resumable(state.get("config"), cfg, latest)
+        if state["frames"] >= int(cfg.collector.total_frames):
+            print(f"run already complete ({state['frames']} frames)")
+            return finished_metrics(run_dir, state["frames"])
     device = resolve_device(cfg.device)
     seed_everything(cfg.seed)
     write_run_info(run_dir, cfg, algo)
@@ -223,8 +232,9 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     reward_scaling = make_reward_scaling(cfg, device)
 
     frames, updates = 0, 0
-    if latest is not None:
-        state = checkpointer.load(latest, buffer if cfg.checkpoint.save_buffer else None)
+    if state is not None:
+        if cfg.checkpoint.save_buffer:
+            checkpointer.load_buffer(latest, buffer)
         agent.loss.load_state_dict(state["loss"])
         agent.collect_policy.load_state_dict(state["collect_policy"])
         for name, opt in agent.optimizers.items():
@@ -342,6 +352,7 @@ def _loop(run: _Run, exit_flag: GracefulExit, frames: int, updates: int) -> dict
             {
                 "frames": frames,
                 "updates": updates,
+                "config": resumable_config(cfg),
                 "loss": agent.loss.state_dict(),
                 "collect_policy": agent.collect_policy.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in agent.optimizers.items()},
@@ -377,15 +388,6 @@ def _loop(run: _Run, exit_flag: GracefulExit, frames: int, updates: int) -> dict
             )
             loss_td = out if out is not None else loss_td
         agent.after_batch(frames)
-        if learned and not exit_flag.requested:
-            # the workers' weights (and exploration state) for the next batch. This waits on
-            # the workers, which a signal to the process group kills: not called once one was
-            # caught, and watched while it runs (the loop's state is whole here)
-            exit_flag.waiting = True
-            try:
-                collector.update_policy_weights_()
-            finally:
-                exit_flag.waiting = False
         bar.update(batch.numel())
 
         done = frames >= total
@@ -426,6 +428,17 @@ def _loop(run: _Run, exit_flag: GracefulExit, frames: int, updates: int) -> dict
             last_ckpt = frames
         if exit_flag.requested:
             break
+        if learned and not done:
+            # the workers' weights (and exploration state) for the next batch, last: this waits
+            # on the workers, which a signal to the process group kills, so it is not called
+            # once one was caught, and is watched while it runs; the batch's logs, evaluation
+            # and checkpoint are written by then, so a checkpoint the watchdog writes here
+            # resumes with nothing of this batch left undone
+            exit_flag.waiting = True
+            try:
+                collector.update_policy_weights_()
+            finally:
+                exit_flag.waiting = False
     if exit_flag.requested:
         if last_ckpt < frames:  # the collector stopped while the batch after it was collected
             save()
@@ -438,6 +451,82 @@ def _loop(run: _Run, exit_flag: GracefulExit, frames: int, updates: int) -> dict
         exit_flag.finish()  # a caught preemption signal goes on to submitit's requeue
     metrics["frames"] = frames
     return metrics
+
+
+#: the settings a run may change when it is resumed: its length, how it is logged, checkpointed
+#: and run (device, compilation, collector processes); every other one changes what it trains
+RESUMABLE_CHANGES = (
+    "collector.total_frames",
+    "collector.num_workers",
+    "collector.env_batching",
+    "device",
+    "compile.",
+    "logger.",
+    "checkpoint.",
+    "replay_buffer.prefetch",
+    "run_dir",
+    "env.budget.*.total_frames",
+    "env.budget.*.log_every",
+    "env.budget.*.eval_every",
+    "env.budget.*.checkpoint_every",
+)
+
+
+def resumable_config(cfg: DictConfig) -> dict[str, object]:
+    """The run's resolved settings as dotted keys, saved in each checkpoint."""
+    flat: dict[str, object] = {}
+
+    def walk(node: object, prefix: str) -> None:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                walk(value, f"{prefix}{key}.")
+        else:
+            flat[prefix[:-1]] = node
+
+    walk(OmegaConf.to_container(cfg, resolve=True), "")
+    return flat
+
+
+def _may_change(key: str) -> bool:
+    for pattern in RESUMABLE_CHANGES:
+        if "*" in pattern:
+            head, tail = pattern.split("*")
+            if (
+                key.startswith(head)
+                and key.endswith(tail)
+                and "." not in key[len(head) : -len(tail)]
+            ):
+                return True
+        elif key == pattern or (pattern.endswith(".") and key.startswith(pattern)):
+            return True
+    return False
+
+
+def check_resumable(saved: dict | None, cfg: DictConfig, checkpoint: Path) -> None:
+    """Refuse to resume ``checkpoint`` with settings other than those it was trained with
+    (outside :data:`RESUMABLE_CHANGES`): the run directory names only the algorithm,
+    environment, loss, tag and seed, and a relaunch with another learning rate, preset or
+    support went on mixing the two (the optimizer's state even kept the old learning rate).
+    Checkpoints written before the settings were saved are resumed unchecked.
+
+    Raises:
+        ValueError: naming each changed setting with its saved and its new value.
+    """
+    if saved is None:
+        return
+    now = resumable_config(cfg)
+    changed = [
+        f"{key}={now.get(key, '<unset>')} (the run has {saved.get(key, '<unset>')})"
+        for key in sorted(set(saved) | set(now))
+        if saved.get(key, "<unset>") != now.get(key, "<unset>") and not _may_change(key)
+    ]
+    if changed:
+        raise ValueError(
+            f"{checkpoint} was trained with other settings than these: {'; '.join(changed)}. "
+            "Resume it with its own settings (only its length, logging, checkpoints, device, "
+            "compilation and collector processes may change), or start a new run: another "
+            "tag= or hydra.run.dir="
+        )
 
 
 def _batches(collector, exit_flag: GracefulExit) -> Iterator[TensorDictBase]:

@@ -6,8 +6,9 @@ DMControl and Pendulum.
     .venv/bin/python -m recipes.sac env=dmc env.domain=fish env.task=swim preset=paper
     .venv/bin/python -m recipes.sac -m seed=0,1,2 loss=mse,hl_gauss,ahl_gauss
 
-Losses (``loss=``): mse (TorchRL's SACLoss, as MSESACLoss), hl_gauss, ahl_gauss, two_hot,
-target_scaled, reward_range, reward_norm, running_stats. The actor, the critics and the
+Losses (``loss=``, the list is ``recipes.config.LOSSES["sac"]``): mse (TorchRL's SACLoss, as
+MSESACLoss), hl_gauss, ahl_gauss, two_sided, dysel, two_hot, target_scaled, reward_range,
+reward_norm, running_stats, simba_v2. The actor, the critics and the
 temperature have an Adam each (as TorchRL's ``sota-implementations/sac``), each with its own
 gradient clipping (``optim.max_grad_norm``).
 """

@@ -504,6 +504,93 @@ def test_a_signal_to_the_whole_process_group_still_checkpoints_and_exits_cleanly
     assert (tmp_path / "checkpoints" / "latest").read_text().strip() == "frames_000000001600"
 
 
+def test_a_resume_with_other_settings_is_refused_before_any_work(tmp_path):
+    """A relaunch into the same run directory with another learning rate or support setting
+    is refused, naming each change with both values, before anything is written (it resumed,
+    mixing the two, and run.json recorded the new ones); a longer run with other logging
+    resumes."""
+    train(tiny("dqn", tmp_path), "dqn", dqn.build)
+    info = (tmp_path / "run.json").read_text()
+    changed = tiny("dqn", tmp_path, "collector.total_frames=300", "optim.lr=0.01",
+                   "loss.support.lr=0.003")
+    with pytest.raises(ValueError) as error:
+        train(changed, "dqn", dqn.build)
+    message = str(error.value)
+    assert "optim.lr=0.01 (the run has 0.00025)" in message
+    assert "loss.support.lr=0.003 (the run has 0.01)" in message
+    assert "total_frames" not in message
+    assert (tmp_path / "run.json").read_text() == info
+    longer = tiny("dqn", tmp_path, "collector.total_frames=300", "env.budget.cpu.log_every=100",
+                  "logger.progress=true")
+    assert train(longer, "dqn", dqn.build)["frames"] == 300
+
+
+def test_relaunching_a_finished_run_builds_nothing(monkeypatch, tmp_path):
+    """A finished run relaunched returns its final metrics from the checkpoint and its logs,
+    without building environments, networks or the replay buffer (for Atari's paper budget:
+    56 GB of buffer loaded only to print "already complete")."""
+    import recipes.loop as loop
+
+    first = train(tiny("dqn", tmp_path), "dqn", dqn.build)
+
+    def refused(*args, **kwargs):
+        raise AssertionError("built for a finished run")
+
+    for name in ("make_env", "make_replay_buffer", "make_logger"):
+        monkeypatch.setattr(loop, name, refused)
+    again = train(tiny("dqn", tmp_path), "dqn", refused)
+    assert again["frames"] == 200 and again["eval/return"] == first["eval/return"]
+
+
+def test_a_watchdog_checkpoint_leaves_nothing_of_its_batch_undone(tmp_path):
+    """The watchdog checkpoints a run blocked handing its weights to the workers after a
+    signal: by then that batch's log and evaluation are written (they were not, and the
+    resumed run skipped them for good: no evaluation at 16 frames)."""
+    script = textwrap.dedent(f"""
+        import os, signal, time
+        from hydra import compose, initialize_config_dir
+        import recipes.loop as loop
+        from recipes import dqn
+        from recipes.checkpointing import GracefulExit
+
+        GracefulExit.grace_s = 1.0
+        real = loop.make_collector
+
+        def patched(*args, **kwargs):
+            collector = real(*args, **kwargs)
+            calls = []
+            def blocked(*a, **k):  # at 16 frames: a signal, then a hand-over that never ends
+                calls.append(1)
+                if len(calls) == 4:
+                    os.kill(os.getpid(), signal.SIGTERM)
+                    time.sleep(60)
+            collector.update_policy_weights_ = blocked
+            return collector
+
+        loop.make_collector = patched
+        with initialize_config_dir(config_dir={str(RECIPES / "conf")!r}, version_base="1.3"):
+            cfg = compose(config_name="dqn", overrides=[
+                "+run_dir={tmp_path}", "collector.total_frames=32",
+                "collector.init_random_frames=4", "optim.batch_size=4",
+                "env.budget.cpu.log_every=8", "env.budget.cpu.eval_every=16",
+                "env.budget.cpu.checkpoint_every=100", "logger.eval_episodes=1",
+                "logger.progress=false", "network.hidden=[16]", "network.num_bins=11"])
+        loop.train(cfg, "dqn", dqn.build)
+        print("not stopped", flush=True)
+    """)
+    result = subprocess.run([PYTHON, "-c", script], cwd=ROOT, env=ENV, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, (result.stdout + result.stderr)[-3000:]
+    assert "not stopped" not in result.stdout
+    assert (tmp_path / "checkpoints" / "latest").read_text().strip() == "frames_000000000016"
+    resumed = tiny("dqn", tmp_path, "collector.total_frames=32", "collector.init_random_frames=4",
+                   "optim.batch_size=4", "env.budget.cpu.log_every=8",
+                   "env.budget.cpu.eval_every=16", "env.budget.cpu.checkpoint_every=100")
+    train(resumed, "dqn", dqn.build)
+    assert _steps(tmp_path, "eval/return") == [16, 32]
+    assert _steps(tmp_path, "train/updates") == [8, 16, 24, 32]
+
+
 def test_sigterm_stops_a_basic_launcher_sweep_after_its_checkpoint(tmp_path):
     """Hydra's default launcher runs a sweep's jobs one after the other in one process: a
     SIGTERM checkpoints the running job and ends the process with 0; the next job never
@@ -979,11 +1066,12 @@ def test_compiled_update_runs_end_to_end_without_recompiling(algo, loss, tmp_pat
 
 
 def test_cudagraphs_without_cuda_is_refused_before_any_environment(tmp_path):
-    """``device=cuda`` on a machine without CUDA is refused too, naming the option."""
+    """``compile.cudagraphs=true device=cuda`` on a machine without CUDA is refused too, at the
+    device: naming ``device=cuda`` and what it needs."""
     cfg = tiny("sac", tmp_path, "compile.cudagraphs=true", "device=cuda")
     if torch.cuda.is_available():
         pytest.skip("CUDA is available: the refusal is for machines without it")
-    with pytest.raises(ValueError, match=r"compile.cudagraphs=true needs .* device=cuda"):
+    with pytest.raises(ValueError, match=r"device=cuda needs CUDA, which this machine does not"):
         train(cfg, "sac", sac.build)
     assert not (tmp_path / "run.json").exists()
 
@@ -1156,3 +1244,36 @@ def test_a_loop_stuck_waiting_for_a_batch_after_a_signal_is_checkpointed_by_the_
     assert result.stdout.splitlines()[0] == "got first"
     assert "checkpointed" in result.stdout and "the loop went on" not in result.stdout
     assert time.monotonic() - start < 60
+
+
+def test_the_recipe_docstrings_list_every_loss_the_recipe_accepts():
+    for algo, module in (("dqn", dqn), ("sac", sac), ("td3", td3)):
+        listed = module.__doc__.split("Losses (")[1].split(". ")[0]
+        for loss in LOSSES[algo]:
+            assert f" {loss}" in listed.replace("\n", " ").replace(",", " "), (algo, loss)
+
+
+@pytest.mark.parametrize(
+    "algo,overrides",
+    [
+        ("sac", ["collector.num_envs=10"]),
+        ("td3", ["collector.num_envs=10"]),
+        ("dqn", ["env=atari", "collector.num_envs=8", "collector.frames_per_batch=32",
+                 "optim.updates_per_batch=8"]),
+        ("sac", ["collector.num_workers=2"]),
+        ("dqn", ["collector.num_workers=2"]),
+    ],
+)
+@pytest.mark.parametrize("preset", ["cpu", "paper"])
+def test_the_readmes_gpu_and_worker_overrides_pass_the_recipes_checks(algo, overrides, preset):
+    """The README's advice for GPUs (parallel environments that divide the batch) and for
+    collector workers composes and passes the up-front validation for both presets (its
+    `collector.num_envs=8` for every recipe and `num_workers=4` were refused: 50 and 4 frames
+    per batch), and keeps the update-to-data ratio of the recipe's default."""
+    from recipes.config import check_config
+
+    cfg = composed(algo, f"preset={preset}", *overrides)
+    check_config(cfg, algo)
+    default = composed(algo, f"preset={preset}", *[o for o in overrides if o.startswith("env=")])
+    ratio = cfg.optim.updates_per_batch / cfg.collector.frames_per_batch
+    assert ratio == default.optim.updates_per_batch / default.collector.frames_per_batch

@@ -583,3 +583,18 @@ def test_half_precision_logits_decode_in_float32():
     logits[36] = 30.0  # exactly representable in bfloat16: the same softmax
     assert torch.equal(narrow.decode(logits.bfloat16()), narrow.decode(logits))
     assert narrow.decode(logits).item() == pytest.approx(1000.0 + 36.5 / 51, abs=1e-4)
+
+
+def test_support_loss_takes_targets_in_target_space_on_a_symlog_support():
+    """``support_loss`` and ``support_loss_grad`` read raw targets, as ``update`` and
+    ``projection_error`` do: on a symlog support they equal a plain support's on the same
+    interval given the symlog-ed targets (they took symlog-space targets, silently)."""
+    symlog = AdaptiveSupport(-2.0, 3.0, 21, symlog=True)
+    plain = AdaptiveSupport(-2.0, 3.0, 21)
+    target = torch.tensor([-30.0, -1.0, 0.5, 5.0, 60.0])
+    torch.testing.assert_close(symlog.support_loss(target), plain.support_loss(F.symlog(target)))
+    torch.testing.assert_close(
+        symlog.support_loss_grad(target), plain.support_loss_grad(F.symlog(target))
+    )
+    projection = symlog.projection_error(target)  # raw targets there too
+    assert projection.shape == target.shape and torch.isfinite(projection).all()

@@ -120,7 +120,8 @@ class Support(nn.Module):
 
     The public tensors (``edges``, ``centres``, ``sigma``, ...) are detached: a critic's loss
     never trains the support. Strategies that change the interval do it in :meth:`update`,
-    which a loss (through its value estimator) calls with every batch of Bellman targets.
+    which a loss calls once per update, after computing the batch's Bellman targets (never its
+    value estimator: computing a target moves nothing).
     Updates happen only in training mode: ``support.eval()`` freezes the interval.
 
     Args:
@@ -563,8 +564,9 @@ class AdaptiveSupport(IntervalSupport):
       ``r + gamma * c_m > c_m`` exactly while ``c_m < r / (1 - gamma)``, so the interval still
       grows to the values' true range, and stops there;
     - centre: ``c`` is fixed at the initial midpoint, or with ``track_centre=True`` follows an
-      exponential moving average of the batch mean of the targets (the paper's ``v_mean``,
-      the mean of the current value estimates).
+      exponential moving average of the batch mean of the Bellman targets: this package's
+      proxy for the paper's ``v_mean`` (the mean of the current value estimates), which the
+      targets are, bootstrapped one step.
 
     Args:
         v_min, v_max: initial interval (default ``[-1, 1]``: started confined).
@@ -647,8 +649,11 @@ class AdaptiveSupport(IntervalSupport):
 
     def support_loss(self, target: Tensor, log_half_width: Tensor | None = None) -> Tensor:
         """Mean squared projection error of ``target`` in bin widths (with ``targets="outside"``,
-        only the targets outside the support contribute), as a function of ``log_half_width``
-        (default: the current one). The objective :meth:`update` descends."""
+        only the targets beyond the outer bin centres contribute), as a function of
+        ``log_half_width`` (default: the current one). The objective :meth:`update` descends.
+        ``target`` is in target space, as :meth:`update`'s and :meth:`projection_error`'s
+        (``symlog``-ed here when the support is)."""
+        target = self._to_space(target)
         if log_half_width is None:
             log_half_width = self.log_half_width
         lower, upper = self._bounds_of(log_half_width)
@@ -675,8 +680,9 @@ class AdaptiveSupport(IntervalSupport):
         With ``targets="outside"`` on the CPU (where a host sync costs nothing) and outside
         ``torch.compile``, only the targets outside are evaluated: the same sum, without the
         work on the targets that add 0 (most of them once the interval covers the values).
+        ``target`` is in target space, as :meth:`support_loss`'s.
         """
-        return self._loss_grad(target, self.centre, self.half_width)
+        return self._loss_grad(self._to_space(target), self.centre, self.half_width)
 
     def _loss_grad(self, target: Tensor, centre: Tensor, half: Tensor) -> Tensor:
         """:meth:`support_loss_grad` on the interval ``[centre - half, centre + half]``."""
@@ -986,9 +992,11 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
       ``coverage=0.99``, ``sigma_ratio=0.75``; at least one bin, so that it is always inside the
       outer centre with half a bin to spare, and for two-hot);
     - ``shrink_slack = 0.02``: an end gives width back only when more than 2% of the bins lie
-      unused beyond its resting place, i.e. when the resolution lost exceeds 2%; with the
-      margins, at most ``2 * margin + 0.25 + 0.02 m`` bins of the support (9.4% at 51 bins) lie
-      beyond the targets' range once settled;
+      unused beyond its resting place, i.e. when the resolution lost exceeds 2%. An end whose
+      gap to the extreme target stays at or under ``shrink_gap = margin + 0.02 m`` bins is never
+      calm, so never shrinks: once settled, at most ``2 * (margin + 0.02 m)`` bins of the support
+      (10.8% at 51 bins) lie beyond the targets' range (an end just shrunk rests ``margin`` bins
+      out);
     - ``patience = 1000`` updates: with ``n`` targets a batch, a region holding a fraction
       ``q`` of the targets' distribution goes unvisited by ``1000 n`` targets with probability
       ``(1 - q)^(1000 n)``: at ``n = 256`` an end gives up a region only when it holds less than
