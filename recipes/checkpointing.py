@@ -12,6 +12,7 @@ import shutil
 import signal
 import sys
 import threading
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -62,7 +63,7 @@ class Checkpointer:
         pointer_tmp.write_text(name + "\n")
         os.replace(pointer_tmp, self.dir / "latest")
         for old in sorted(p for p in self.dir.glob("frames_*") if p.is_dir())[: -self.keep]:
-            shutil.rmtree(old, ignore_errors=True)
+            shutil.rmtree(old, onerror=_warn_undeleted)
         return final
 
     def load(self, path: Path, buffer: ReplayBuffer | None = None) -> dict:
@@ -76,6 +77,12 @@ class Checkpointer:
         """Fill ``buffer`` from the checkpoint ``path`` when it holds one."""
         if (path / "buffer").exists():
             buffer.loads(path / "buffer")
+
+
+def _warn_undeleted(function, path, excinfo) -> None:
+    """``shutil.rmtree``'s error handler for old checkpoints: a failure is reported (it was
+    ignored, and a disk filling up with checkpoints said nothing), and the run goes on."""
+    warnings.warn(f"could not delete old checkpoint file {path}: {excinfo[1]}", RuntimeWarning, 2)
 
 
 def rng_state() -> dict:
@@ -123,8 +130,14 @@ class GracefulExit:
         for sig in self.signals():
             try:
                 self._previous[sig] = signal.signal(sig, self._handle)
-            except ValueError:  # not the main thread
-                pass
+            except ValueError:  # not the main thread: Python delivers signals to that one only
+                warnings.warn(
+                    "train() runs outside the main thread: SIGTERM and the preemption signal "
+                    "will not write a checkpoint (they end the process as usual)",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+                break
 
     @staticmethod
     def signals() -> list[int]:

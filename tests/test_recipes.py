@@ -1277,3 +1277,26 @@ def test_the_readmes_gpu_and_worker_overrides_pass_the_recipes_checks(algo, over
     default = composed(algo, f"preset={preset}", *[o for o in overrides if o.startswith("env=")])
     ratio = cfg.optim.updates_per_batch / cfg.collector.frames_per_batch
     assert ratio == default.optim.updates_per_batch / default.collector.frames_per_batch
+
+
+def test_an_old_checkpoint_that_cannot_be_deleted_is_reported(monkeypatch, tmp_path):
+    """Deleting checkpoints beyond ``checkpoint.keep`` that fails warns (it was silent) and
+    the new checkpoint is still written."""
+    import shutil as shell
+
+    from recipes.checkpointing import Checkpointer
+
+    checkpointer = Checkpointer(tmp_path, keep=1)
+    checkpointer.save(1, {"frames": 1})
+    real = shell.rmtree
+
+    def failing(path, *args, **kwargs):
+        if Path(path).name == "frames_000000000001" and "onerror" in kwargs:
+            kwargs["onerror"](os.unlink, str(path), (PermissionError, PermissionError("no"), None))
+            return None
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr("recipes.checkpointing.shutil.rmtree", failing)
+    with pytest.warns(RuntimeWarning, match="could not delete old checkpoint file"):
+        checkpointer.save(2, {"frames": 2})
+    assert checkpointer.latest().name == "frames_000000000002"
