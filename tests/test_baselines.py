@@ -127,11 +127,35 @@ def _mse_td3():
 
 
 def test_mse_td3_reports_the_range_of_tds_target_value():
+    """The range of the targets TD3's value estimator returned in that forward, read by a spy
+    on the estimator (comparing with the loss's own ``target_value`` output, which the range is
+    computed from, could not fail)."""
     loss = _mse_td3()
     assert isinstance(loss, TD3Loss)
+    seen = []
+    estimate = loss.value_estimator.value_estimate
+
+    def spy(*args, **kwargs):
+        target = estimate(*args, **kwargs)
+        seen.append(target.detach().clone())
+        return target
+
+    loss.value_estimator.value_estimate = spy
     out = loss(_data(discrete=False))
-    torch.testing.assert_close(out["target_min"], out["target_value"].min())
-    torch.testing.assert_close(out["target_max"], out["target_value"].max())
+    (target,) = seen
+    torch.testing.assert_close(out["target_min"], target.min())
+    torch.testing.assert_close(out["target_max"], target.max())
+
+
+def test_mse_sac_refuses_sac_v1s_value_network():
+    actor, critic, spec = _sac_parts()
+    value = TensorDictModule(
+        MLP(in_features=OBS, out_features=1, num_cells=[16]),
+        in_keys=["observation"],
+        out_keys=["state_value"],
+    )
+    with pytest.raises(ValueError, match="MSESACLoss does not take value_network"):
+        MSESACLoss(actor, critic, value_network=value, action_spec=spec)
 
 
 def test_mse_tensordict_free_call_and_reduction_none():
@@ -423,3 +447,10 @@ def test_a_copied_loss_is_independent_and_its_critic_decodes_with_its_own_suppor
     assert find_support(getattr(twin, network)) is twin.support
     twin.support.update(torch.linspace(-50.0, 80.0, 64))
     assert (support.v_min.item(), support.v_max.item()) == (-1.0, 1.0)
+    if algo != "dqn":  # the ensemble call the loss uses decodes on the copy's own support
+        td = TensorDict(
+            observation=torch.randn(2, 5, OBS), action=torch.rand(2, 5, ACT), batch_size=[2, 5]
+        )
+        out = twin._vmap_qnetworkN0(td[0], twin.qvalue_network_params)
+        decoded = twin.support.decode(out["state_action_value_logits"])
+        torch.testing.assert_close(out["state_action_value"].squeeze(-1), decoded)

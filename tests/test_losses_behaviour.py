@@ -66,6 +66,7 @@ def test_two_losses_sharing_an_estimator_step_only_their_own_support():
     first, second = AdaptiveSupport(-1.0, 1.0, BINS), AdaptiveSupport(-1.0, 1.0, BINS)
     a, b = LOSSES["dqn"](first), LOSSES["dqn"](second)
     b.value_estimator = a.value_estimator  # one TorchRL estimator, two losses
+    assert b.value_estimator is a.value_estimator  # (nn.Module's setattr had kept b's own)
     data = _data(discrete=True, reward_scale=100.0)
     _call(a, data)
     _call(a, data)

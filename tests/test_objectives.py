@@ -263,13 +263,16 @@ def _params_with_grad(params):
 def test_gradients_reach_only_the_right_parameters(algo):
     support = AdaptiveSupport(-1.0, 1.0, BINS)
     loss = LOSSES[algo](support)
+    # the interval as leaves that would receive a gradient if any loss term reached them
+    support.lower.requires_grad_(True)
+    support.upper.requires_grad_(True)
     out = _call(loss, _data(discrete=algo == "dqn", reward_scale=10.0))
     critic = getattr(loss, CRITIC_PARAMS[algo])
     target = getattr(loss, f"target_{CRITIC_PARAMS[algo]}")
     out[CRITIC_LOSS[algo]].backward(retain_graph=True)
     assert len(_params_with_grad(critic)) == len(list(critic.values(True, True)))
     assert not _params_with_grad(target)
-    assert all(not b.requires_grad for b in support.buffers())
+    assert support.lower.grad is None and support.upper.grad is None
     if algo == "dqn":
         return
     assert not _params_with_grad(loss.actor_network_params)
@@ -277,6 +280,7 @@ def test_gradients_reach_only_the_right_parameters(algo):
     out["loss_actor"].backward()
     assert _params_with_grad(loss.actor_network_params)
     assert not _params_with_grad(critic) and not _params_with_grad(target)
+    assert support.lower.grad is None and support.upper.grad is None
 
 
 @pytest.mark.parametrize("algo", sorted(LOSSES))
@@ -322,7 +326,7 @@ def test_support_is_held_once(algo):
         "support" not in ".".join(k)
         for k in getattr(loss, f"target_{CRITIC_PARAMS[algo]}").keys(True, True)
     )
-    assert not any(p is b for p in loss.parameters() for b in support.buffers())
+    assert not [name for name, _ in loss.named_parameters() if "support" in name]
 
 
 @pytest.mark.parametrize("algo", sorted(LOSSES))
@@ -774,3 +778,22 @@ def test_a_reward_support_refuses_another_discount_than_the_targets(algo):
     lazy = LOSSES[algo](RewardRangeSupport(-1.0, 1.0, BINS, gamma=0.9))
     with pytest.raises(ValueError, match=r"gamma=0\.99 but its RewardRangeSupport.*gamma=0\.9\b"):
         _call(lazy, data)
+    # an estimator assigned directly (TorchRL's value_estimator setter) is checked too
+    other = LOSSES[algo](RewardRangeSupport(-1.0, 1.0, BINS, gamma=0.99))
+    estimator = copy.copy(loss.value_estimator)
+    estimator.gamma = 0.9 if not isinstance(estimator.gamma, torch.Tensor) else torch.tensor(0.9)
+    with pytest.raises(ValueError, match=r"gamma=0\.9 but its RewardRangeSupport.*gamma=0\.99"):
+        other.value_estimator = estimator
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_a_list_of_critics_is_refused_naming_the_argument(algo):
+    """TorchRL's SAC and TD3 take a list of critics; a categorical ensemble decodes once for all
+    its members on one support, so these losses take one critic and say so (they failed with
+    AttributeError: 'list' object has no attribute 'modules')."""
+    support = AdaptiveSupport(-1.0, 1.0, BINS)
+    loss = LOSSES[algo](support)
+    critic = loss.qvalue_network
+    cls = type(loss)
+    with pytest.raises(TypeError, match="takes one critic module .* not a list of critics"):
+        cls(loss.actor_network, [critic, critic], support=support)

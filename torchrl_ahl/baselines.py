@@ -103,10 +103,17 @@ class MSEDQNLoss(DQNTargetMixin, DQNLoss):
 class MSESACLoss(SACLoss):
     """TorchRL's :class:`~torchrl.objectives.SACLoss` (SAC v2, ``loss_function="l2"`` by
     default), returning also ``target_min`` and ``target_max`` of the soft Bellman targets that
-    ``SACLoss._compute_target_v2`` computes. Same arguments as ``SACLoss``."""
+    ``SACLoss._compute_target_v2`` computes. Same arguments as ``SACLoss``, except
+    ``value_network`` (SAC v1, whose target is the value network's: this package's losses are
+    SAC v2)."""
 
     def __init__(self, actor_network: nn.Module, qvalue_network: nn.Module, **kwargs) -> None:
         check_loss_options(type(self).__name__, kwargs)
+        if kwargs.get("value_network") is not None:
+            raise ValueError(
+                "MSESACLoss does not take value_network: it is SAC v2, the baseline of "
+                "AHLGaussianSACLoss (use torchrl.objectives.SACLoss for SAC v1)"
+            )
         kwargs.setdefault("loss_function", "l2")
         super().__init__(actor_network, qvalue_network, **kwargs)
         self.__dict__["_pending_target"] = None

@@ -19,7 +19,11 @@ same instance. The order of operations is the same in every loss and reads top t
 critic loss (``forward`` for DQN, ``qvalue_v2_loss`` for SAC, ``value_loss`` for TD3): run the
 online critic, compute the Bellman target with TorchRL's value estimator, call
 ``self.support.update(target, reward, logits=...)`` once, encode the target on the updated
-support, take the cross-entropy. Nothing else moves the support: calling the value estimator
+support, take the cross-entropy. The actor's loss decodes the critic on the interval of the
+moment TorchRL's forward computes it: after the update in SAC (``SACLoss.forward`` computes the
+critic loss first), before it in TD3 (``TD3Loss.forward`` computes the actor loss first); the
+interval moves by at most a relative 1% a step (AdaptiveSupport's defaults), and each loss keeps
+TorchRL's order of its terms. Nothing else moves the support: calling the value estimator
 yourself (to log a target, say) leaves it as it is, and ``support.eval()`` freezes it. For
 AHL-Gaussian the update is one gradient step of the interval on the projection error (no
 ``loss_support`` term, nothing for the user's optimizer to do, and ``SoftUpdate`` /
@@ -113,6 +117,18 @@ def check_loss_options(loss: str, options: dict) -> None:
         n = options["num_qvalue_nets"]
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"{loss} got num_qvalue_nets={n!r}: it must be an integer >= 1")
+
+
+def check_one_critic(loss: str, critic: object) -> None:
+    """Refuse a list of critics (TorchRL's SAC and TD3 take one): a categorical ensemble is
+    ``num_qvalue_nets`` copies of one critic's parameters, decoded once for all its members on
+    one support."""
+    if isinstance(critic, (list, tuple)):
+        raise TypeError(
+            f"{loss} takes one critic module (num_qvalue_nets copies of its parameters are "
+            f"made), not a {type(critic).__name__} of critics: their ensemble call decodes once "
+            "for all members, on one support"
+        )
 
 
 def loss_mask(loss: LossModule, tensordict: TensorDictBase, like: Tensor) -> Tensor | None:
@@ -219,7 +235,13 @@ class _CategoricalCriticMixin:
         support = self.__dict__["_modules"]["support"]
         if id(support) not in memo:
             memo[id(support)] = copy.deepcopy(support, memo)
-        return deepcopy_module(self, memo)
+        copied = deepcopy_module(self, memo)
+        if any(k.startswith("_vmap_q") for k in copied.__dict__):  # SAC's and TD3's
+            # the ensemble's vmapped critic calls are closures over the critic they were built
+            # for: copied as they are, they decoded the copy's logits with the original's
+            # critic, hence its support; rebuilt on the copy's own critic
+            copied._make_vmap()
+        return copied
 
     def _logits(self, tensordict: TensorDictBase) -> Tensor:
         """The critic's logits in ``tensordict`` (written by the critic's call), or a
@@ -241,6 +263,18 @@ class _CategoricalCriticMixin:
                 f"output{hint}"
             )
         return logits
+
+    def __setattr__(self, name: str, value) -> None:
+        # ``loss.value_estimator = estimator``: TorchRL's property setter stores it as the
+        # loss's estimator, but nn.Module's __setattr__ catches a module value first and
+        # registers it as a submodule named "value_estimator", which the property never reads
+        # (the loss went on with its own estimator). Stored where the property reads it, and
+        # its discount checked against the support's, as make_value_estimator does.
+        if name == "value_estimator":
+            super().__setattr__("_value_estimator", value)
+            self._check_discount()
+            return
+        super().__setattr__(name, value)
 
     def make_value_estimator(self, value_type=None, **hyperparams):
         """TorchRL's ``make_value_estimator``, refusing a discount other than the support's
@@ -445,7 +479,8 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
 
     Same arguments as TorchRL's :class:`~torchrl.objectives.DQNLoss` (``delay_value``,
     ``double_dqn``, ``action_space``, ``reduction``, ``use_prioritized_weights``), except
-    ``loss_function``, plus the ``support``. The value network writes the logits
+    ``loss_function`` and the deprecated ``priority_key`` (set the key with
+    ``loss.set_keys(priority=...)``), plus the ``support``. The value network writes the logits
     ``(..., num_actions, num_bins)`` under ``action_value_logits`` and the decoded values under
     ``action_value`` (see :class:`~torchrl_ahl.CategoricalQValueActor`).
 
@@ -632,6 +667,7 @@ class AHLGaussianSACLoss(_CategoricalCriticMixin, SACLoss):
         **kwargs,
     ) -> None:
         check_loss_options(type(self).__name__, kwargs)
+        check_one_critic(type(self).__name__, qvalue_network)
         for unsupported in ("value_network", "loss_function"):
             if kwargs.get(unsupported) is not None:
                 raise ValueError(
@@ -753,6 +789,7 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
         **kwargs,
     ) -> None:
         check_loss_options(type(self).__name__, kwargs)
+        check_one_critic(type(self).__name__, qvalue_network)
         if kwargs.get("loss_function") is not None:
             raise ValueError(
                 "AHLGaussianTD3Loss does not take loss_function: it uses cross-entropy"
