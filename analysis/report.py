@@ -49,13 +49,35 @@ def read_scalar(run_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray] | Non
 
 
 def find_runs(roots: list[Path]) -> dict[tuple[str, str, str], list[Path]]:
+    """The runs under ``roots`` grouped by ``(algo, env, label)``; a directory reached through
+    two roots (``report runs runs/Toy-v0``) counts once.
+
+    Raises:
+        ValueError: when two different runs of one group have the same seed (two copies of a
+            run, or runs of other settings under one label): a seed would count twice.
+    """
     groups: dict[tuple[str, str, str], list[Path]] = defaultdict(list)
+    seen: set[Path] = set()
+    seeds: dict[tuple[str, str, str, object], Path] = {}
     for root in roots:
         for info_path in sorted(root.rglob("run.json")):
+            run = info_path.parent.resolve()
+            if run in seen:
+                continue
+            seen.add(run)
             info = json.loads(info_path.read_text())
             tag = info.get("config", {}).get("tag") or ""
             label = info.get("label") or f"{info['loss']}{tag}"
-            groups[(info["algo"], info["env"], label)].append(info_path.parent)
+            key = (info["algo"], info["env"], label)
+            seed = info.get("seed", info.get("config", {}).get("seed"))
+            if (*key, seed) in seeds:
+                raise ValueError(
+                    f"runs {seeds[(*key, seed)]} and {info_path.parent} are both seed {seed} of "
+                    f"{'/'.join(key)}: report one copy of each run (or give the other settings "
+                    "their own tag=)"
+                )
+            seeds[(*key, seed)] = info_path.parent
+            groups[key].append(info_path.parent)
     return groups
 
 
@@ -92,12 +114,20 @@ def complete(
     done: dict[tuple[str, str, str], list[Path]] = defaultdict(list)
     unfinished = []
     for key, runs in groups.items():
+        lengths: dict[int, Path] = {}
         for run in runs:
             total, last = total_frames(_info(run)), final_frame(run)
             if total is not None and last is not None and last >= total:
                 done[key].append(run)
+                lengths.setdefault(total, run)
             else:
                 unfinished.append(run)
+        if len(lengths) > 1:  # their "final" returns would be taken at different frames
+            named = ", ".join(f"{run} ({total} frames)" for total, run in sorted(lengths.items()))
+            raise ValueError(
+                f"the finished runs of {'/'.join(key)} have different lengths: {named}; report "
+                "runs of one length together (or give the others their own tag=)"
+            )
     return dict(done), unfinished
 
 

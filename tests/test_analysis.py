@@ -363,3 +363,29 @@ def test_a_diverged_run_is_logged_complete_and_scores_as_no_learning(tmp_path):
     scores = study2_report.score_matrices(groups)
     # R_0 = 0 (every first evaluation), R_top = 10 (the best finite final)
     np.testing.assert_allclose(scores["mse"]["sac/A"], [1.0, 0.0, 0.5])
+
+
+def test_a_run_reached_through_two_roots_counts_once(tmp_path):
+    """``report runs runs/Toy-v0``: the runs under both roots are found twice and counted once
+    (every seed counted twice before, in the table, the bands and the IQM)."""
+    for seed in range(2):
+        _fake_run(tmp_path / "runs", "mse", seed, [0.0, 10.0 * (seed + 1)], [0.0] * 2)
+    groups = report.find_runs([tmp_path / "runs", tmp_path / "runs" / "Toy-v0"])
+    assert {key: len(runs) for key, runs in groups.items()} == {("sac", "Toy-v0", "mse"): 2}
+
+
+def test_two_copies_of_a_seed_in_one_group_are_refused(tmp_path):
+    _fake_run(tmp_path / "a", "mse", 0, [0.0, 10.0], [0.0] * 2)
+    _fake_run(tmp_path / "b", "mse", 0, [0.0, 20.0], [0.0] * 2)
+    with pytest.raises(ValueError, match="are both seed 0 of sac/Toy-v0/mse"):
+        report.find_runs([tmp_path / "a", tmp_path / "b"])
+
+
+def test_finished_runs_of_different_lengths_in_one_group_are_refused(tmp_path):
+    """Their "final" returns would be taken at 2,000 and 4,000 frames and averaged (and the
+    curve cut to the shorter one's frames)."""
+    _fake_run(tmp_path / "runs", "mse", 0, [0.0, 10.0], [0.0] * 2)
+    _fake_run(tmp_path / "runs", "mse", 1, [0.0, 5.0, 8.0, 500.0], [0.0] * 4)
+    with pytest.raises(ValueError, match=r"different lengths: .*seed0 \(2000 frames\), .*seed1 "
+                                         r"\(4000 frames\)"):
+        report.make_report([tmp_path / "runs"], tmp_path / "out")
