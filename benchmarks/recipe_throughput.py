@@ -52,6 +52,8 @@ from torchrl_ahl.rewards import SimbaV2RewardScaling  # noqa: E402
 
 BUILDERS = {"dqn": dqn.build, "sac": sac.build, "td3": td3.build}
 LOSS_CHOICES = ("mse", "hl_gauss", "ahl_gauss", "two_sided", "dysel")
+#: the settings that label a row (the loss, the mode, the device): not for --set
+FIXED_KEYS = ("loss", "compile", "device")
 MODES = {
     "eager": [],
     "compiled": ["compile.enabled=true"],
@@ -72,6 +74,8 @@ class Pipeline:
     batch_size: int
     frames_per_batch: int
     reward_scaling: SimbaV2RewardScaling | None = None
+    #: updates before the CUDA graphs are captured, which warming up must pass
+    capture_after: int = 0
     updates: int = 0
     frames: int = 0
     seconds: list[float] = field(default_factory=list)
@@ -131,6 +135,13 @@ def build_pipeline(
         batch_size=int(cfg.optim.batch_size),
         frames_per_batch=int(cfg.collector.frames_per_batch),
         reward_scaling=make_reward_scaling(cfg, dev),
+        # CudaGraphModule captures a step at its compile.warmup-th call (warmup - 1 eager calls
+        # first), and TD3's actor step runs every policy_delay updates: two calls of margin
+        capture_after=(
+            (int(cfg.compile.warmup) + 2) * (int(cfg.td3.policy_delay) if algo == "td3" else 1)
+            if mode == "cudagraphs"
+            else 0
+        ),
     )
 
 
@@ -195,7 +206,14 @@ def main(argv: list[str] | None = None) -> str:
     args = parser.parse_args(argv)
     algos = args.algos.split(",")
     losses = args.losses.split(",")
-    cuda = args.device.startswith("cuda")
+    # the rows' labels are the loss, the mode and the device: overrides may not change them
+    fixed = [o for o in args.set if o.split("=")[0].lstrip("+~").split(".")[0] in FIXED_KEYS]
+    if fixed:
+        raise ValueError(
+            f"--set {' '.join(fixed)}: the {', '.join(FIXED_KEYS)} settings are the rows' "
+            "labels; choose them with --losses, --modes and --device"
+        )
+    cuda = resolve_device(args.device).type == "cuda"  # auto: CUDA where there is one
     modes = (args.modes or ("eager,compiled,cudagraphs" if cuda else "eager,compiled")).split(",")
     for name, values, valid in (("--algos", algos, BUILDERS), ("--modes", modes, MODES)):
         bad = [v for v in values if v not in valid]
@@ -226,6 +244,8 @@ def main(argv: list[str] | None = None) -> str:
                         while len(p.buffer) < p.batch_size:  # fill, then warm up
                             p.run(1)
                         p.run(args.warmup)
+                        while p.updates < p.capture_after:  # past the CUDA-graph capture
+                            p.run(1)
                         print(
                             f"built and warmed up {algo} {loss} {mode} "
                             f"({time.perf_counter() - start:.0f} s)",

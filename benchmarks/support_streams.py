@@ -26,6 +26,10 @@ The streams (``U[a, b]``: uniform targets; coverage is computed exactly, not sam
   over its smallest value, minus 1) and the number of reversals of its direction over the last
   1,000 updates.
 
+With no critic there are no logits: DySEL (``dysel``) runs without its cross-entropy term,
+on its width and coverage terms only (what its ``update`` does when given no logits), which is
+not the controller a training run uses.
+
 Usage: ``.venv/bin/python benchmarks/support_streams.py [--scale 0.1] [--markdown]``
 (``--scale`` shortens every stream, for a smoke run).
 """
@@ -159,8 +163,8 @@ def main(argv: list[str] | None = None) -> None:
     """Parse the flags and print one row per stream and strategy."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scale", type=positive, default=1.0, help="shorten every stream")
-    parser.add_argument("--streams", nargs="*", default=list(STREAMS), choices=list(STREAMS))
-    parser.add_argument("--strategies", nargs="*", default=list(STRATEGIES))
+    parser.add_argument("--streams", nargs="+", default=list(STREAMS), choices=list(STREAMS))
+    parser.add_argument("--strategies", nargs="+", default=list(STRATEGIES))
     parser.add_argument("--markdown", action="store_true", help="print a Markdown table")
     args = parser.parse_args(argv)
     unknown = sorted(set(args.strategies) - set(STRATEGIES))

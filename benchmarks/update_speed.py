@@ -242,15 +242,27 @@ def loss_terms(out: TensorDict) -> torch.Tensor:
 ALGOS = {"sac": sac_parts, "td3": td3_parts, "dqn": dqn_parts}
 
 
-def make_update(name: str, method: str, bins: int) -> tuple[Callable, Callable]:
+def make_update(
+    name: str, method: str, bins: int, compile: bool = False
+) -> tuple[Callable, Callable]:
     """The full update of ``name`` with ``method`` (loss, backward, optimizer step, target
-    update) and its batch maker."""
+    update) and its batch maker. With ``compile``, the loss, backward and optimizer step are
+    ``torch.compile``-d after one eager call (TorchRL's ``compile_with_warmup``, as the
+    recipes' ``compile.enabled``) and the target update stays eager, as in the recipes:
+    ``HardUpdate`` counts in a Python integer, which a compiled step would recompile for at
+    every call (DQN's ran out of recompilations in its first round and then ran eagerly)."""
     loss, optim, updater, batch_fn = ALGOS[name](method, bins)
 
-    def step(batch):
+    def learn(batch):
         loss_terms(loss(batch)).backward()
         optim.step()
         optim.zero_grad(set_to_none=True)
+
+    if compile:
+        learn = compile_with_warmup(learn, warmup=1)
+
+    def step(batch):
+        learn(batch)
         updater.step()
 
     return step, batch_fn
@@ -288,9 +300,7 @@ def time_algo(
     the recipes' ``compile.enabled``), and compiled during the warm-up, before any timing."""
     now = CLOCKS[clock]
     torch.manual_seed(0)
-    runners = {m: make_update(name, m, bins) for m in methods}
-    if compile:
-        runners = {m: (compile_with_warmup(s, warmup=1), fn) for m, (s, fn) in runners.items()}
+    runners = {m: make_update(name, m, bins, compile) for m in methods}
     with room_to_compile(len(methods) if compile else 0):
         return _time_rounds(runners, methods, repeats, steps, now)
 
@@ -354,6 +364,10 @@ def main(argv: list[str] | None = None) -> None:
         "1 to 1.5 minutes per method on a 2-core CPU)",
     )
     args = parser.parse_args(argv)
+    if args.clock == "cpu" and args.threads != 1:
+        # the process's CPU time adds every thread's, spin-waiting included: per update only
+        # where one thread does all the work
+        parser.error("--clock cpu needs --threads 1 (it adds up the CPU time of every thread)")
     if args.threads:
         torch.set_num_threads(args.threads)
     random.seed(0)

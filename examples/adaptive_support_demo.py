@@ -1,10 +1,17 @@
-"""An AdaptiveSupport tracking a stream of Bellman-like targets that grows, then settles.
+"""An AdaptiveSupport (the paper's AHL-Gaussian) on a stream of Bellman-like targets that
+grows, then settles.
 
     .venv/bin/python examples/adaptive_support_demo.py
 
 Targets are drawn around a "value" that grows from 0 to 400 over the first 1,500 updates and
 then stays; the support starts at [-1, 1]. Every 250 updates the script prints the interval, the
-fraction of the batch inside it and the mean absolute projection error, in bin widths.
+fraction of the batch inside it (the batch the support was just updated with) and the mean
+absolute projection error, in bin widths.
+
+What it shows is the method's known limit: the interval grows to cover the targets, stays
+centred on its start (0) and keeps growing slowly after the stream settles (about [-611, 611]
+for targets around 400 +- 50: three quarters of the bins unused). TwoSidedAdaptiveSupport
+follows and shrinks to the targets instead (README, "Supports: no range to choose").
 """
 
 import torch

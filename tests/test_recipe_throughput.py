@@ -50,6 +50,10 @@ def test_unknown_choices_name_the_option_and_the_accepted_values():
         bench.main(["--algos", "sac", "--losses", "c51"])
     with pytest.raises(ValueError, match="--modes=cudagraphs needs --device=cuda"):
         bench.main(["--modes", "cudagraphs"])
+    # the rows' labels (loss, mode, device) cannot be overridden behind their backs
+    for override in ("loss=mse", "compile.enabled=false", "device=cuda"):
+        with pytest.raises(ValueError, match="settings are the rows' labels"):
+            bench.main(["--set", override])
 
 
 def test_simba_v2_pipelines_scale_rewards_as_train_does(tmp_path, monkeypatch):

@@ -80,6 +80,9 @@ def test_a_drift_stream_shorter_than_its_warm_up_reports_no_coverage():
 def test_a_scale_that_is_not_positive_is_refused_naming_the_flag(capsys):
     import pytest
 
-    with pytest.raises(SystemExit):
-        support_streams.main(["--scale", "-5"])
-    assert "argument --scale: must be > 0, got -5" in capsys.readouterr().err
+    for bad in ("-5", "inf", "nan"):  # inf overflowed int(updates * scale) with a traceback
+        with pytest.raises(SystemExit):
+            support_streams.main(["--scale", bad])
+        assert f"argument --scale: must be a finite number > 0, got {bad}" in (
+            capsys.readouterr().err
+        )

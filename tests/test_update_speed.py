@@ -55,10 +55,47 @@ def test_out_of_range_flags_are_refused_naming_the_flag(flag, value, minimum, ca
     assert f"argument {flag}: must be an integer >= {minimum}, got {value}" in err
 
 
+def test_the_cpu_clock_is_refused_with_several_threads(capsys):
+    with pytest.raises(SystemExit):
+        bench.main(["--clock", "cpu", "--threads", "2"])
+    assert "--clock cpu needs --threads 1" in capsys.readouterr().err
+
+
+def test_a_compiled_update_leaves_the_target_update_outside(monkeypatch):
+    """``--compile`` compiles the loss, backward and optimizer step, not the target update:
+    HardUpdate's Python counter would make every call recompile (DQN ran out of
+    recompilations in its first round). The compiled function (recorded, not compiled here)
+    leaves the counter alone; the update steps it once."""
+    wrapped = []
+    monkeypatch.setattr(bench, "compile_with_warmup", lambda f, warmup: wrapped.append(f) or f)
+    parts = bench.ALGOS["dqn"]
+    seen = {}
+
+    def recording(method, bins):
+        loss, optim, updater, batch_fn = parts(method, bins)
+        seen["updater"] = updater
+        return loss, optim, updater, batch_fn
+
+    monkeypatch.setitem(bench.ALGOS, "dqn", recording)
+    step, batch_fn = bench.make_update("dqn", "hl_gauss", 11, compile=True)
+    (learn,) = wrapped
+    batch = batch_fn()
+    learn(batch)
+    assert seen["updater"].counter == 0
+    step(batch)
+    assert seen["updater"].counter == 1
+
+
 def test_a_tiny_cpu_clock_run_prints_every_method(capsys):
     # --clock cpu --threads 1, the README's command for a shared machine
-    bench.main(["--algos", "sac", "--bins", "11", "--repeats", "2", "--steps", "1",
-                "--threads", "1", "--clock", "cpu", "--methods", "mse", "hl_gauss"])
+    import torch
+
+    threads = torch.get_num_threads()
+    try:
+        bench.main(["--algos", "sac", "--bins", "11", "--repeats", "2", "--steps", "1",
+                    "--threads", "1", "--clock", "cpu", "--methods", "mse", "hl_gauss"])
+    finally:
+        torch.set_num_threads(threads)  # process-wide: the worker's later tests keep theirs
     lines = capsys.readouterr().out.splitlines()
     assert "1 threads" in lines[0] and "cpu ms per update" in lines[0]
     rows = [line.split() for line in lines[2:]]
