@@ -180,13 +180,25 @@ def claim_table(groups: Groups, scores, tasks: list[str], reps: int = REPS) -> s
     return "\n".join(lines) + "\n"
 
 
+def performance_profiles(matrices: dict[str, np.ndarray], taus: np.ndarray, reps: int = REPS):
+    """rliable's performance profiles and their bootstrap bands, each method's seeded on its
+    own (as :func:`interval_estimates`): a method's band does not move when another method is
+    added (with one seeding for all, each drew from where the previous one left NumPy's global
+    generator)."""
+    profiles, cis = {}, {}
+    for name, scores in matrices.items():
+        np.random.seed(0)
+        one, ci = rly.create_performance_profile({name: scores}, taus, reps=reps)
+        profiles[name], cis[name] = one[name], ci[name]
+    return profiles, cis
+
+
 def plot_profiles(
     matrices: dict[str, np.ndarray], path: Path, title: str, reps: int = REPS
 ) -> None:
     """rliable's performance profiles (fraction of runs above each normalised score)."""
     taus = np.linspace(-0.25, 1.25, 31)
-    np.random.seed(0)
-    profiles, cis = rly.create_performance_profile(matrices, taus, reps=reps)
+    profiles, cis = performance_profiles(matrices, taus, reps)
     fig, axes = _figure(1, height=4.2)
     ax = axes[0]
     for i, m in enumerate(sorted(matrices)):

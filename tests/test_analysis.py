@@ -389,3 +389,15 @@ def test_finished_runs_of_different_lengths_in_one_group_are_refused(tmp_path):
     with pytest.raises(ValueError, match=r"different lengths: .*seed0 \(2000 frames\), .*seed1 "
                                          r"\(4000 frames\)"):
         report.make_report([tmp_path / "runs"], tmp_path / "out")
+
+
+def test_a_methods_performance_profile_band_does_not_move_when_another_is_added():
+    from analysis import study2_report
+
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(0, 1, (5, 2)), rng.uniform(0, 1, (5, 2))
+    taus = np.linspace(0.0, 1.0, 5)
+    alone = study2_report.performance_profiles({"a": a}, taus, reps=200)
+    both = study2_report.performance_profiles({"b": b, "a": a}, taus, reps=200)
+    np.testing.assert_array_equal(alone[0]["a"], both[0]["a"])
+    np.testing.assert_array_equal(alone[1]["a"], both[1]["a"])
