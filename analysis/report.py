@@ -237,7 +237,9 @@ def plot_metric(tasks, name: str, ylabel: str, path: Path, rng, *, log: bool = F
 def final_table(tasks, rng, row_seed: int | None = None) -> str:
     """The final evaluation return of every method per task, with its bootstrap interval drawn
     from ``rng``, or, with ``row_seed``, from a generator of the row's own (seeded by
-    ``row_seed`` and the row's name), so that a row does not change when rows are added."""
+    ``row_seed`` and the row's name), so that a row does not change when rows are added.
+    Seeds whose final return is not finite (diverged) are left out of the statistics and
+    counted in the seeds column (``4 (+1 diverged)``); the row order stays defined."""
     lines = [
         "| algorithm | environment | method | seeds | final return: mean [95% CI] | IQM |",
         "| --- | --- | --- | ---: | ---: | ---: |",
@@ -252,7 +254,12 @@ def final_table(tasks, rng, row_seed: int | None = None) -> str:
                     finals.append(s[1][-1])
             if not finals:
                 continue
-            x = np.array(finals)
+            every = np.array(finals)
+            x = every[np.isfinite(every)]  # a diverged seed (NaN or inf return) is counted apart
+            diverged = f" (+{len(every) - len(x)} diverged)" if len(x) < len(every) else ""
+            if not len(x):
+                rows.append((-np.inf, f"| {algo} | {env} | {loss} | 0{diverged} | - | - |"))
+                continue
             row_rng = rng
             if row_seed is not None:
                 row_rng = np.random.default_rng(
@@ -262,7 +269,7 @@ def final_table(tasks, rng, row_seed: int | None = None) -> str:
             rows.append(
                 (
                     x.mean(),
-                    f"| {algo} | {env} | {loss} | {len(x)} | "
+                    f"| {algo} | {env} | {loss} | {len(x)}{diverged} | "
                     f"{x.mean():.1f} [{lo:.1f}, {hi:.1f}] | {float(iqm(x)):.1f} |",
                 )
             )

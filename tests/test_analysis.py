@@ -401,3 +401,17 @@ def test_a_methods_performance_profile_band_does_not_move_when_another_is_added(
     both = study2_report.performance_profiles({"b": b, "a": a}, taus, reps=200)
     np.testing.assert_array_equal(alone[0]["a"], both[0]["a"])
     np.testing.assert_array_equal(alone[1]["a"], both[1]["a"])
+
+
+def test_a_diverged_seed_is_counted_apart_in_the_report_table(tmp_path):
+    """One of three seeds ends with a NaN return: the row's statistics are the finite seeds'
+    (it read nan [nan, nan], and sorting on NaN left the row order undefined), and the seeds
+    column says one diverged."""
+    for seed, final in enumerate([10.0, 20.0, float("nan")]):
+        _fake_run(tmp_path / "runs", "mse", seed, [0.0, final], [0.0] * 2)
+    _fake_run(tmp_path / "runs", "hl_gauss", 0, [0.0, 50.0], [0.0] * 2)
+    report.make_report([tmp_path / "runs"], tmp_path / "out")
+    table = (tmp_path / "out" / "results.md").read_text().splitlines()
+    rows = [line for line in table if line.startswith("| sac")]
+    assert rows[0].startswith("| sac | Toy-v0 | hl_gauss | 1 |")
+    assert rows[1].startswith("| sac | Toy-v0 | mse | 2 (+1 diverged) | 15.0 [")
