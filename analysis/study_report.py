@@ -137,13 +137,21 @@ def normalised_scores(groups) -> dict[str, dict[str, np.ndarray]]:
 
 
 def aggregate_table(groups, rng: np.random.Generator) -> str:
+    """Each method's normalised scores over the question's tasks: IQM and mean with stratified
+    bootstrap intervals. Only methods with runs on every task of the question are ranked (a
+    method on an easy task alone would rank above the others); the rest are listed under the
+    table with the tasks they miss, as in part two."""
     scores = normalised_scores(groups)
+    tasks = sorted({task for per_task in scores.values() for task in per_task})
     lines = [
         "| method | tasks x seeds | normalised score IQM [95% CI] | mean [95% CI] |",
         "| --- | ---: | ---: | ---: |",
     ]
+    missing = {m: [t for t in tasks if t not in per_task] for m, per_task in scores.items()}
     rows = []
     for method, per_task in scores.items():
+        if missing[method]:
+            continue
         allx = np.concatenate(list(per_task.values()))
         q = float(iqm(allx))
         q_ci = stratified_bootstrap(per_task, lambda x: float(iqm(x)), rng)
@@ -151,6 +159,10 @@ def aggregate_table(groups, rng: np.random.Generator) -> str:
         rows.append((q, f"| {method} | {len(allx)} | {_fmt(q, *q_ci)} | "
                         f"{_fmt(float(allx.mean()), *m_ci)} |"))
     lines += [row for _, row in sorted(rows, key=lambda r: -r[0])]
+    left = [f"{m} (no runs on {', '.join(t)})" for m, t in sorted(missing.items()) if t]
+    if left:
+        lines.append("")
+        lines.append("Left out, not on every task: " + "; ".join(left))
     return "\n".join(lines) + "\n"
 
 

@@ -96,9 +96,14 @@ def test_study_aggregates_hand_worked(tmp_path):
     np.testing.assert_allclose(scores["m2"]["sac/B"], [1.0, 1.0])
     np.testing.assert_allclose(scores["m1"]["sac/Hopper-v5"], [1020.272305 / 3254.572305] * 2)
     table = study_report.aggregate_table(report.find_runs([tmp_path]), np.random.default_rng(0))
-    # m2: 0.25, 0.25, 1, 1 -> IQM (middle two) 0.625; m1 without Hopper: 0.5, 1, 0, 0
-    assert "| m2 | 4 | 0.62 [" in table  # 0.625 printed with two decimals
+    # m2 has no Hopper run: left out of the ranking (ranked over its two tasks it came first)
+    assert "| m2 |" not in table
+    assert "Left out, not on every task: m2 (no runs on sac/Hopper-v5)" in table
     assert "| m1 | 6 |" in table
+    # on the tasks both have, m2: 0.25, 0.25, 1, 1 -> IQM (middle two) 0.625
+    shared = {k: v for k, v in report.find_runs([tmp_path]).items() if k[1] != "Hopper-v5"}
+    table = study_report.aggregate_table(shared, np.random.default_rng(0))
+    assert "| m2 | 4 | 0.62 [" in table  # 0.625 printed with two decimals
 
 
 def test_the_report_command_prints_its_table(tmp_path):
