@@ -75,7 +75,7 @@ def score_matrices(groups: Groups) -> dict[str, dict[str, np.ndarray]]:
 
 def as_matrix(per_task: dict[str, np.ndarray], tasks: list[str]) -> np.ndarray | None:
     """``runs x tasks`` for rliable: the first ``n`` seeds of every task, ``n`` the fewest a task
-    has (``None`` when a task has none)."""
+    has (``None`` when a task has none); the aggregate table names the seeds left out."""
     if any(t not in per_task or not len(per_task[t]) for t in tasks):
         return None
     n = min(len(per_task[t]) for t in tasks)
@@ -320,9 +320,19 @@ def _aggregate(
     tasks = sorted({t for s in scores.values() for t in s})
     matrices = {m: x for m, s in scores.items() if (x := as_matrix(s, tasks)) is not None}
     partial = sorted(set(scores) - set(matrices))
+    # as_matrix keeps every task's first n seeds, n the fewest: the complete runs beyond are
+    # named, not dropped silently
+    cut = [
+        f"{m} on {t}: {len(scores[m][t]) - matrices[m].shape[0]}"
+        for m in sorted(matrices)
+        for t in tasks
+        if len(scores[m][t]) > matrices[m].shape[0]
+    ]
     table = aggregate_table(matrices, reps) + (
         f"\nNot in the aggregate (no complete run yet on some of the {len(tasks)} tasks): "
-        f"{', '.join(partial)}.\n" if partial else "")
+        f"{', '.join(partial)}.\n" if partial else "") + (
+        "\nSeeds beyond the fewest a method has on a task, left out of its aggregate (rliable "
+        f"takes a runs x tasks matrix): {'; '.join(cut)}.\n" if cut else "")
     plot_profiles(matrices, profiles, f"{title} ({len(tasks)} tasks)", reps)
     return table, scores, tasks
 

@@ -420,3 +420,19 @@ def test_a_diverged_seed_is_counted_apart_in_the_report_table(tmp_path):
     rows = [line for line in table if line.startswith("| sac")]
     assert rows[0].startswith("| sac | Toy-v0 | hl_gauss | 1 |")
     assert rows[1].startswith("| sac | Toy-v0 | mse | 2 (+1 diverged) | 15.0 [")
+
+
+def test_study2_aggregate_names_the_seeds_its_matrix_leaves_out(tmp_path):
+    """rliable takes runs x tasks: a method with 3 complete seeds on A and 2 on B is
+    aggregated over 2 x 2, and the table names the seed of A left out (it was dropped
+    silently)."""
+    from analysis import study2_report
+
+    for env, values in (("A", [10.0, 20.0, 30.0]), ("B", [50.0, 60.0])):
+        for seed, v in enumerate(values):
+            _study2_run(tmp_path, env, "two_sided_pm1", seed, v)
+    table, _, _ = study2_report._aggregate(
+        report.find_runs([tmp_path]), "t", tmp_path / "profiles.png", reps=50
+    )
+    assert "| two_sided" in table and " 2 x 2 |" in table
+    assert "left out of its aggregate" in table and "on sac/A: 1" in table
