@@ -97,6 +97,21 @@ def check_schedules(cfg: DictConfig, algo: str) -> None:
             continue
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{key}={value} must be an integer >= 1")
+    if algo == "td3":  # clamp(clip, -clip) with a negative clip shifts every target action
+        for key in ("policy_noise", "noise_clip", "exploration_noise"):
+            value = cfg.td3[key]
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+                raise ValueError(f"td3.{key}={value} must be a number >= 0")
+    if algo == "sac":
+        value = cfg.sac.alpha_init
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            raise ValueError(f"sac.alpha_init={value} must be a number > 0")
+    if cfg.loss.name == "c51":
+        atoms, low, high = cfg.loss.num_atoms, cfg.loss.v_min, cfg.loss.v_max
+        if isinstance(atoms, bool) or not isinstance(atoms, int) or atoms < 2:
+            raise ValueError(f"loss.num_atoms={atoms} must be an integer >= 2")
+        if not low < high:
+            raise ValueError(f"loss.v_min={low} must be below loss.v_max={high} (C51's atoms)")
     if algo == "dqn":
         eps = cfg.dqn.get("eval_eps", 0.0)
         if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 <= eps < 1.0:

@@ -245,9 +245,11 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
                     f"{latest} holds no reward-scaling statistics, but loss={cfg.loss.name} "
                     f"scales rewards: resume it with the loss it was trained with"
                 )
-            reward_scaling.load_state_dict(state["reward_scaling"])
-            # the collector starts new episodes: no return is running
-            reward_scaling.running_return.zero_()
+            # the collector starts new episodes: no return is running, and the number of
+            # environments may have changed (collector.num_workers)
+            saved = dict(state["reward_scaling"])
+            saved["running_return"] = torch.zeros_like(reward_scaling.running_return)
+            reward_scaling.load_state_dict(saved)
         frames, updates = state["frames"], state["updates"]
         saved = state.get("stateful", {})
         for name, obj in agent.stateful.items():

@@ -106,20 +106,25 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> Agent:
     max_grad_norm = float(cfg.optim.max_grad_norm)
 
     def gradient_step(sample: TensorDictBase, update_actor: bool) -> TensorDictBase:
+        # TD3Loss's forward: the critics' loss (the support's step, the priority, the logged
+        # terms; its actor loss, on the critics before their step, is only logged)
         out = loss(sample)
         critic_optim.zero_grad(set_to_none=True)
-        actor_optim.zero_grad(set_to_none=True)
-        # the actor's loss sees the critics' parameters detached: each loss reaches only its
-        # own network's parameters
-        (out["loss_qvalue"] + out["loss_actor"] if update_actor else out["loss_qvalue"]).backward()
+        out["loss_qvalue"].backward()
         if max_grad_norm > 0:
             nn.utils.clip_grad_norm_(critic_params, max_grad_norm)
         critic_optim.step()
         if update_actor:
+            # the actor against the critics just stepped (Fujimoto et al. 2018, TorchRL's
+            # sota-implementations/td3); its loss sees their parameters detached
+            actor_optim.zero_grad(set_to_none=True)
+            loss_actor, _ = loss.actor_loss(sample)
+            loss_actor.backward()
             if max_grad_norm > 0:
                 nn.utils.clip_grad_norm_(actor_params, max_grad_norm)
             actor_optim.step()
             target_updater.step()  # after both steps: the targets track the updated networks
+            out.set("loss_actor", loss_actor)
         return with_priority(out.detach(), sample)
 
     # one step (one graph, one capture) per branch: a captured graph replays the branch it took
@@ -127,7 +132,9 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> Agent:
     critic_step = accelerate(partial(gradient_step, update_actor=False), cfg)
 
     def update(sample: TensorDictBase, index: int) -> TensorDictBase:
-        return (critic_and_actor_step if index % delay == 0 else critic_step)(sample)
+        # the actor every policy_delay-th update, the first after policy_delay critic updates
+        # (Fujimoto et al.'s total_it % policy_freq == 0, counted from 1)
+        return (critic_and_actor_step if (index + 1) % delay == 0 else critic_step)(sample)
 
     return Agent(
         loss=loss,

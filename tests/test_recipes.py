@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -237,6 +238,12 @@ INVALID = [
     ("dqn", "device=gpu",
      "device=gpu is not a device; valid choices: auto, cpu, cuda, cuda:<index>"),
     ("sac", "compile.mode=bogus", "compile.mode=bogus is unknown; valid choices: default,"),
+    # a negative clip shifted every target action by it; alpha_init=0 failed in log(); C51 on
+    # decreasing atoms projected silently wrong
+    ("td3", "td3.noise_clip=-0.5", "td3.noise_clip=-0.5 must be a number >= 0"),
+    ("td3", "td3.policy_noise=-0.2", "td3.policy_noise=-0.2 must be a number >= 0"),
+    ("sac", "sac.alpha_init=0", "sac.alpha_init=0 must be a number > 0"),
+
 ]
 
 
@@ -281,6 +288,29 @@ def test_wandb_gets_the_project_and_the_config(monkeypatch, tmp_path):
     assert seen["project"] == "my-project"
     assert seen["config"]["optim"]["batch_size"] == 16 and seen["config"]["loss"]["name"]
     assert seen["log_dir"] == str(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "overrides,message",
+    [
+        (["loss.v_min=10"], "loss.v_min=10 must be below loss.v_max=10.0 (C51's atoms)"),
+        (["network.num_bins=1"], "loss.num_atoms=1 must be an integer >= 2"),
+    ],
+)
+def test_c51s_atoms_are_checked_before_any_environment(overrides, message, tmp_path):
+    cfg = tiny("dqn", tmp_path, "loss=c51", *overrides)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        train(cfg, "dqn", dqn.build)
+    assert not (tmp_path / "run.json").exists()
+
+
+def test_simba_v2_resumes_with_another_number_of_workers(tmp_path):
+    """The scaling's running return has one entry per environment; a resume may change
+    collector.num_workers (it crashed loading a size-1 running return into a size-2 one)."""
+    first = train(tiny("sac", tmp_path, "loss=simba_v2"), "sac", sac.build)
+    longer = tiny("sac", tmp_path, "loss=simba_v2", "collector.num_workers=5",
+                  "collector.total_frames=300")
+    assert train(longer, "sac", sac.build)["frames"] == 300 > first["frames"]
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
@@ -702,7 +732,9 @@ def test_paper_budgets_carry_their_papers_update_ratio_and_buffer_storage():
     assert paper.env.budget.paper.target_update_every == 1000
     cpu = composed("dqn", "env=minatar")
     assert (cpu.optim.batch_size, cpu.optim.updates_per_batch) == (64, 1)
-    assert composed("dqn", "env=atari", "preset=paper").replay_buffer.storage == "memmap"
+    atari = composed("dqn", "env=atari", "preset=paper")
+    assert atari.replay_buffer.storage == "memmap"
+    assert atari.optim.batch_size == 32  # Mnih et al. 2015's (it fell back to 64)
     assert composed("dqn", "env=atari").replay_buffer.storage == "tensor"
     override = composed("dqn", "env=minatar", "preset=paper", "optim.batch_size=128")
     assert override.optim.batch_size == 128
@@ -827,9 +859,12 @@ def test_sac_has_an_optimizer_per_network_and_clips_each(tmp_path):
 
 
 def test_td3_target_networks_follow_the_updated_networks(tmp_path):
-    """At an actor step, every target parameter becomes the soft update towards the online
-    parameter after its optimizer stepped: (1 - tau) * target + tau * online_after. Between
-    actor steps the actor and the targets stay put and the critics move."""
+    """At an actor step (every policy_delay-th update, the first after policy_delay critic
+    updates), the critics step first and the actor's loss is computed on them (Fujimoto et al.
+    2018; it saw the critics before their step), then every target parameter becomes the soft
+    update towards the online parameter after its optimizer stepped: (1 - tau) * target + tau *
+    online_after. Between actor steps the actor and the targets stay put and the critics
+    move."""
     torch.manual_seed(0)
     tau = 0.25
     cfg = tiny("td3", tmp_path, f"optim.tau={tau}")
@@ -845,16 +880,33 @@ def test_td3_target_networks_follow_the_updated_networks(tmp_path):
                          "target_actor_network_params", "target_qvalue_network_params")
         }
 
+    first = snapshot()
+    agent.update(data, 0)  # update 0: the critics only (policy_delay 2)
     before = snapshot()
-    agent.update(data, 0)  # step 0: critics, actor, then targets
+    for name in ("actor_network_params", "target_actor_network_params",
+                 "target_qvalue_network_params"):
+        assert (before[name] == first[name]).all(), name
+    assert not (before["qvalue_network_params"] == first["qvalue_network_params"]).all()
+    seen = []
+    actor_loss = loss.actor_loss
+
+    def spy(td):  # the critics' parameters each actor loss is computed with
+        seen.append(loss.qvalue_network_params.detach().clone())
+        return actor_loss(td)
+
+    loss.actor_loss = spy
+    agent.update(data, 1)  # update 1: critics, then the actor on them, then targets
     after = snapshot()
+    # the actor's loss sees the critics after their step (it saw them before it)
+    assert (seen[-1] == after["qvalue_network_params"]).all()
+    assert not (seen[-1] == before["qvalue_network_params"]).all()
     for net in ("actor", "qvalue"):
         online, target = f"{net}_network_params", f"target_{net}_network_params"
         assert not (after[online] == before[online]).all(), f"{net} did not move"
         expected = before[target] * (1 - tau) + after[online] * tau
         for key, value in expected.items(True, True):
             torch.testing.assert_close(after[target][key], value, msg=f"{net} {key}")
-    agent.update(data, 1)  # not an actor step (policy_delay 2)
+    agent.update(data, 2)  # not an actor step (policy_delay 2)
     third = snapshot()
     for name in ("actor_network_params", "target_actor_network_params",
                  "target_qvalue_network_params"):

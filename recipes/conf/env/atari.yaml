@@ -26,6 +26,7 @@ budget:
     init_random_frames: 20000
     buffer_size: 1000000   # two 4x84x84 uint8 stacks each: about 56 GB, so on disk
     storage: memmap
+    batch_size: 32   # Mnih et al. 2015 (and Dopamine, TorchRL's dqn/config_atari.yaml)
     eps_decay_frames: 250000
     target_update_every: 2000   # updates (8000 agent steps at one update per 4)
     log_every: 10000
