@@ -138,6 +138,21 @@ def test_a_batch_of_another_number_of_environments_is_refused():
         scaling.observe(batch(torch.ones(3, 4), torch.zeros(3, 4)))
 
 
+def test_a_batch_without_dones_or_with_wider_rewards_is_refused_naming_the_entry():
+    """A missing done entry (it failed with 'NoneType' has no attribute 'reshape') and a reward
+    of two values per transition (an invalid-shape error) are refused naming the entry."""
+    scaling = SimbaV2RewardScaling(gamma=0.9, num_envs=1)
+    no_done = TensorDict({"next": {"reward": torch.ones(4, 1)}}, [4])
+    with pytest.raises(KeyError, match=r"observe needs the batch.*next.*done.* entry"):
+        scaling.observe(no_done)
+    wide = TensorDict(
+        {"next": {"reward": torch.ones(4, 2), "done": torch.zeros(4, 1, dtype=torch.bool)}}, [4]
+    )
+    with pytest.raises(ValueError, match=r"one reward per transition: .* has shape \(4, 2\)"):
+        scaling.observe(wide)
+    assert scaling.running_return.item() == 0.0  # nothing was observed
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA: statistics on the GPU")
 def test_statistics_on_the_gpu_take_batches_stored_on_the_cpu():
     scaling = SimbaV2RewardScaling(gamma=0.9).to("cuda")

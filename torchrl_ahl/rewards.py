@@ -92,10 +92,25 @@ class SimbaV2RewardScaling(Transform):
         ``("next", "reward")`` and ``("next", "done")``; non-finite rewards are skipped.
 
         Raises:
-            ValueError: when the batch's environments are not ``num_envs``.
+            KeyError: naming the reward or done entry the batch lacks.
+            ValueError: when the batch's environments are not ``num_envs``, or its rewards or
+                dones are not one per transition.
         """
-        reward = batch.get(self.in_keys[0])
-        done = batch.get(("next", "done"))
+        entries = {"reward": self.in_keys[0], "done": ("next", "done")}
+        found = {name: batch.get(key, None) for name, key in entries.items()}
+        for name, value in found.items():
+            if value is None:
+                raise KeyError(
+                    f"{type(self).__name__}.observe needs the batch's {entries[name]!r} entry "
+                    f"(batch keys: {sorted(map(str, batch.keys(True, True)))[:8]})"
+                )
+            if value.numel() != batch.numel():
+                raise ValueError(
+                    f"{type(self).__name__}.observe needs one {name} per transition: "
+                    f"{entries[name]!r} has shape {tuple(value.shape)} for a batch of size "
+                    f"{tuple(batch.batch_size)} (a scalar reward has a trailing 1)"
+                )
+        reward, done = found["reward"], found["done"]
         steps = batch.batch_size[-1] if batch.batch_dims else 1
         if steps == 0:
             return

@@ -3,7 +3,9 @@
 # paper's DQN (Young & Tian 2019, examples/dqn.py: 5M frames, 100k buffer, one update of 32
 # transitions per frame, target every 1000 updates = 1000 frames, epsilon from 1 over 100k
 # frames; the paper ends at 0.1, the recipe at dqn.eps_end=0.05 unless told dqn.eps_end=0.1;
-# the paper's optimizer is RMSProp, the recipe's Adam at the same learning rate).
+# the paper's optimizer is RMSProp, the recipe's Adam at the same learning rate; the paper
+# anneals epsilon after its 5k replay-start frames, the recipe from frame 0, so it reaches its
+# end value at 100k frames, not 105k).
 kind: minatar
 actions: discrete
 name: Breakout
