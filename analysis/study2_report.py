@@ -242,6 +242,19 @@ def bins_table(groups: Groups) -> str:
     return "\n".join(lines) + "\n"
 
 
+def on_common_frames(series: list[tuple[np.ndarray, np.ndarray]]):
+    """``(frames, runs x frames)`` of ``(frames, values)`` series on the frames every one of
+    them logged, as :func:`analysis.report.curves` aligns them (``None`` when there are none):
+    stacking them by row put the values of different frames in one column."""
+    if not series:
+        return None
+    common = sorted(set.intersection(*(set(f.tolist()) for f, _ in series)))
+    if not common:
+        return None
+    grid = np.array(common)
+    return grid, np.stack([np.interp(grid, f, v) for f, v in series])
+
+
 def plot_inside(groups: Groups, path: Path) -> None:
     by_task: dict[tuple[str, str], Groups] = defaultdict(dict)
     for key, runs in sorted(groups.items()):
@@ -250,12 +263,12 @@ def plot_inside(groups: Groups, path: Path) -> None:
     for ax, ((algo, env), cells) in zip(axes, by_task.items(), strict=False):
         for i, ((_, _, label), runs) in enumerate(cells.items()):
             fr = [f for f in (inside_fraction(r) for r in runs) if f is not None]
-            if not fr:
+            aligned = on_common_frames(fr)
+            if aligned is None:
                 continue
-            n = min(len(f[0]) for f in fr)
-            y = np.stack([f[1][:n] for f in fr])
-            ax.plot(fr[0][0][:n], y.mean(0), color=f"C{i % 10}", label=f"{label} (n={len(fr)})")
-            ax.fill_between(fr[0][0][:n], y.min(0), y.max(0), color=f"C{i % 10}", alpha=0.15)
+            grid, y = aligned
+            ax.plot(grid, y.mean(0), color=f"C{i % 10}", label=f"{label} (n={len(fr)})")
+            ax.fill_between(grid, y.min(0), y.max(0), color=f"C{i % 10}", alpha=0.15)
         ax.set_ylim(0, 1.05)
         _finish_panel(ax, f"{algo.upper()} on {env}", "width inside targets' range (band: "
                       "min-max)", 6)
