@@ -449,3 +449,16 @@ def test_study2_inside_curves_align_runs_by_frame():
     np.testing.assert_array_equal(grid, [1000, 2000, 3000])
     np.testing.assert_allclose(values, [[0.1, 0.2, 0.3], [0.5, 0.7, 0.8]])
     assert study2_report.on_common_frames([]) is None
+
+
+def test_the_report_table_takes_the_iqm_not_the_mean(tmp_path):
+    """Finals 0, 1, 2, 100 (hand-worked): the mean is 25.75, the IQM the mean of the middle two,
+    1.5 (the other table fixtures have IQM = mean, so swapping one for the other went
+    unnoticed)."""
+    for seed, final in enumerate([0.0, 1.0, 2.0, 100.0]):
+        _fake_run(tmp_path / "runs", "mse", seed, [0.0, final], [0.0] * 2)
+    report.make_report([tmp_path / "runs"], tmp_path / "out")
+    table = (tmp_path / "out" / "results.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| sac | Toy-v0 | mse"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[3] == "4" and cells[4].startswith("25.8 [") and cells[5] == "1.5"
