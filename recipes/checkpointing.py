@@ -164,8 +164,14 @@ class GracefulExit:
         signal halfway through writing a batch can leave the loop blocked on the rest of it for
         good; blocked there, the loop's state is that of the last whole batch, so it is
         checkpointed from here, the signal handed on (submitit's requeue) and the process
-        ended. Blocked anywhere else, it is left to finish (or to SLURM's SIGKILL)."""
+        ended; so is a run blocked shutting its killed workers down once its checkpoint is
+        written (looked for every second until :meth:`finish`). Blocked anywhere else, it is
+        left to finish (or to SLURM's SIGKILL)."""
         if not self.waiting or self.checkpoint is None:
+            if self._previous:  # not finished: look again (the loop may block later, closing)
+                timer = threading.Timer(1.0, self._stuck)
+                timer.daemon = True
+                timer.start()
             return
         print(
             f"{self.name}: the collector did not return {self.grace_s:.0f} s after the signal; "

@@ -447,9 +447,15 @@ def _loop(run: _Run, exit_flag: GracefulExit, frames: int, updates: int) -> dict
         print(f"{exit_flag.name}: checkpoint written at {frames} frames, exiting", flush=True)
     bar.close()
     try:
+        if exit_flag.requested:
+            # the checkpoint is written: should shutting down the workers the signal killed
+            # block, the watchdog ends the process (nothing is left to save)
+            exit_flag.checkpoint = lambda: None
+            exit_flag.waiting = True
         _close(collector.shutdown, exit_flag)
         _close(eval_env.close, exit_flag)
     finally:
+        exit_flag.waiting = False
         exit_flag.finish()  # a caught preemption signal goes on to submitit's requeue
     metrics["frames"] = frames
     return metrics
