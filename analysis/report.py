@@ -150,17 +150,24 @@ def iqm(values: np.ndarray, axis: int = 0) -> np.ndarray:
     return trim_mean(values, 0.25, axis=axis)
 
 
-def curves(runs: list[Path], name: str) -> tuple[np.ndarray, np.ndarray] | None:
-    """Seeds x steps on the steps every run logged (runs of one group share their schedule)."""
-    series = [s for s in (read_scalar(r, name) for r in runs) if s is not None]
+def on_common_frames(
+    series: list[tuple[np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(frames, runs x frames)`` of ``(frames, values)`` series on the frames every one of
+    them logged (``None`` when there are none): stacking them by row would put the values of
+    different frames in one column."""
     if not series:
         return None
-    common = sorted(set.intersection(*(set(s[0].tolist()) for s in series)))
+    common = sorted(set.intersection(*(set(f.tolist()) for f, _ in series)))
     if not common:
         return None
     grid = np.array(common)
-    values = np.stack([np.interp(grid, s[0], s[1]) for s in series])
-    return grid, values
+    return grid, np.stack([np.interp(grid, f, v) for f, v in series])
+
+
+def curves(runs: list[Path], name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """Seeds x steps on the steps every run logged (runs of one group share their schedule)."""
+    return on_common_frames([s for s in (read_scalar(r, name) for r in runs) if s is not None])
 
 
 def _band(ax, grid, values, label, rng, color=None, linestyle="-"):

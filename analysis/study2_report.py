@@ -41,6 +41,7 @@ from analysis.report import (  # noqa: E402
     curves,
     find_runs,
     make_report,
+    on_common_frames,
 )
 from analysis.study_report import _fmt, _split_tag, fill_blocks, normalised_scores  # noqa: E402
 
@@ -240,19 +241,6 @@ def bins_table(groups: Groups) -> str:
             f"{100 * np.mean([f[1][-1] for f in fr]):.1f}% |"
         )
     return "\n".join(lines) + "\n"
-
-
-def on_common_frames(series: list[tuple[np.ndarray, np.ndarray]]):
-    """``(frames, runs x frames)`` of ``(frames, values)`` series on the frames every one of
-    them logged, as :func:`analysis.report.curves` aligns them (``None`` when there are none):
-    stacking them by row put the values of different frames in one column."""
-    if not series:
-        return None
-    common = sorted(set.intersection(*(set(f.tolist()) for f, _ in series)))
-    if not common:
-        return None
-    grid = np.array(common)
-    return grid, np.stack([np.interp(grid, f, v) for f, v in series])
 
 
 def plot_inside(groups: Groups, path: Path) -> None:

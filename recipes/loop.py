@@ -8,6 +8,7 @@ script.
 
 from __future__ import annotations
 
+import fnmatch
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -276,7 +277,7 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
     collector.set_seed(int(cfg.seed) + frames)
     exit_flag = GracefulExit()
     try:
-        run = _Run(
+        return _loop(
             cfg,
             algo,
             agent,
@@ -288,8 +289,10 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
             logger,
             b,
             device,
+            exit_flag=exit_flag,
+            frames=frames,
+            updates=updates,
         )
-        return _loop(run, exit_flag, frames, updates)
     except (Exception, KeyboardInterrupt):
         # an error (or Ctrl-C) in the loop: the workers and the environment are shut down and
         # the signal handlers put back before it propagates (a caught signal is not handed on:
@@ -304,34 +307,24 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
         raise
 
 
-@dataclass
-class _Run:
-    """What :func:`train` built for the loop."""
-
-    cfg: DictConfig
-    algo: str
-    agent: Any
-    collector: Any
-    eval_env: Any
-    buffer: Any
-    reward_scaling: Any
-    checkpointer: Checkpointer
-    logger: Any
-    b: Any
-    device: Any
-
-
-def _loop(run: _Run, exit_flag: GracefulExit, frames: int, updates: int) -> dict[str, float]:
+def _loop(
+    cfg: DictConfig,
+    algo: str,
+    agent: Any,
+    collector: Any,
+    eval_env: Any,
+    buffer: Any,
+    reward_scaling: Any,
+    checkpointer: Checkpointer,
+    logger: Any,
+    b: Any,
+    device: Any,
+    *,
+    exit_flag: GracefulExit,
+    frames: int,
+    updates: int,
+) -> dict[str, float]:
     """The loop of :func:`train` over the collector's batches, from ``frames`` on."""
-    cfg, algo, agent, collector, eval_env = (
-        run.cfg,
-        run.algo,
-        run.agent,
-        run.collector,
-        run.eval_env,
-    )
-    buffer, reward_scaling, checkpointer = run.buffer, run.reward_scaling, run.checkpointer
-    logger, b, device = run.logger, run.b, run.device
     total = int(cfg.collector.total_frames)
     init_random_frames = int(cfg.collector.init_random_frames)
     throughput = Throughput()
@@ -468,9 +461,9 @@ RESUMABLE_CHANGES = (
     "collector.num_workers",
     "collector.env_batching",
     "device",
-    "compile.",
-    "logger.",
-    "checkpoint.",
+    "compile.*",
+    "logger.*",
+    "checkpoint.*",
     "replay_buffer.prefetch",
     "run_dir",
     "env.budget.*.total_frames",
@@ -496,18 +489,7 @@ def resumable_config(cfg: DictConfig) -> dict[str, object]:
 
 
 def _may_change(key: str) -> bool:
-    for pattern in RESUMABLE_CHANGES:
-        if "*" in pattern:
-            head, tail = pattern.split("*")
-            if (
-                key.startswith(head)
-                and key.endswith(tail)
-                and "." not in key[len(head) : -len(tail)]
-            ):
-                return True
-        elif key == pattern or (pattern.endswith(".") and key.startswith(pattern)):
-            return True
-    return False
+    return any(fnmatch.fnmatchcase(key, pattern) for pattern in RESUMABLE_CHANGES)
 
 
 def check_resumable(saved: dict | None, cfg: DictConfig, checkpoint: Path) -> None:

@@ -441,14 +441,15 @@ def test_study2_aggregate_names_the_seeds_its_matrix_leaves_out(tmp_path):
 def test_study2_inside_curves_align_runs_by_frame():
     """Runs that logged at different frames are compared at the frames all of them logged (the
     plot stacked them by row: the value at 2,000 frames of one run beside another's at 1,500)."""
-    from analysis import study2_report
+    from analysis import report, study2_report
 
+    assert study2_report.on_common_frames is report.on_common_frames  # one alignment for both
     a = (np.array([1000, 2000, 3000]), np.array([0.1, 0.2, 0.3]))
     b = (np.array([1000, 1500, 2000, 3000]), np.array([0.5, 0.6, 0.7, 0.8]))
-    grid, values = study2_report.on_common_frames([a, b])
+    grid, values = report.on_common_frames([a, b])
     np.testing.assert_array_equal(grid, [1000, 2000, 3000])
     np.testing.assert_allclose(values, [[0.1, 0.2, 0.3], [0.5, 0.7, 0.8]])
-    assert study2_report.on_common_frames([]) is None
+    assert report.on_common_frames([]) is None
 
 
 def test_the_report_table_takes_the_iqm_not_the_mean(tmp_path):

@@ -668,6 +668,28 @@ def composed(algo: str, *overrides: str):
         return compose(config_name=algo, overrides=list(overrides))
 
 
+def test_only_the_resumable_settings_may_change_on_a_resume(tmp_path):
+    """Each pattern of ``RESUMABLE_CHANGES`` against keys it covers and keys it must not (a
+    prefix that is not a section, a budget entry that changes what is trained)."""
+    from recipes.loop import check_resumable, resumable_config
+
+    cfg = composed("sac")
+    saved = resumable_config(cfg)
+    allowed = {
+        "collector.total_frames": 1,
+        "compile.mode": "max-autotune",
+        "logger.backend": "csv",
+        "env.budget.cpu.total_frames": 1,
+        "env.budget.paper.eval_every": 1,
+    }
+    check_resumable({**saved, **{k: f"{v}x" for k, v in allowed.items()}}, cfg, tmp_path)
+    refused = ["optim.lr", "loss.support.num_bins", "env.budget.cpu.buffer_size",
+               "collector.total_frames_per_batch", "compiled"]
+    for key in refused:
+        with pytest.raises(ValueError, match=re.escape(f"{key}=")):
+            check_resumable({**saved, key: "changed"}, cfg, tmp_path)
+
+
 @pytest.mark.parametrize("algo,env", [("dqn", "minatar"), ("sac", "mujoco"), ("td3", "dmc")])
 @pytest.mark.parametrize("preset", ["cpu", "paper"])
 def test_sizes_default_to_the_preset_budget_and_have_short_overrides(algo, env, preset):
