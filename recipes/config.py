@@ -3,6 +3,7 @@ and the run-wide settings (device, seeds) every recipe applies first."""
 
 from __future__ import annotations
 
+import math
 import random
 
 import numpy as np
@@ -106,6 +107,13 @@ def check_schedules(cfg: DictConfig, algo: str) -> None:
         value = cfg.sac.alpha_init
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
             raise ValueError(f"sac.alpha_init={value} must be a number > 0")
+        value = cfg.sac.scale_lb
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not number or not 0 < value < math.inf:
+            raise ValueError(
+                f"sac.scale_lb={value} must be a finite number > 0 (the policy's smallest "
+                "standard deviation; TorchRL's sota SAC uses 0.1)"
+            )
     if cfg.loss.name == "c51":
         atoms, low, high = cfg.loss.num_atoms, cfg.loss.v_min, cfg.loss.v_max
         if isinstance(atoms, bool) or not isinstance(atoms, int) or atoms < 2:

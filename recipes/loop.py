@@ -473,6 +473,11 @@ RESUMABLE_CHANGES = (
 )
 
 
+#: settings added after checkpoints began to save their config, with the value the runs of such
+#: checkpoints were trained with: a checkpoint without the key is compared with that value
+SETTINGS_ADDED: dict[str, object] = {"sac.scale_lb": 1e-4}
+
+
 def resumable_config(cfg: DictConfig) -> dict[str, object]:
     """The run's resolved settings as dotted keys, saved in each checkpoint."""
     flat: dict[str, object] = {}
@@ -505,6 +510,7 @@ def check_resumable(saved: dict | None, cfg: DictConfig, checkpoint: Path) -> No
     if saved is None:
         return
     now = resumable_config(cfg)
+    saved = {**{k: v for k, v in SETTINGS_ADDED.items() if k in now}, **saved}
     changed = [
         f"{key}={now.get(key, '<unset>')} (the run has {saved.get(key, '<unset>')})"
         for key in sorted(set(saved) | set(now))

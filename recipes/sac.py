@@ -52,7 +52,7 @@ def build(cfg: DictConfig, env: EnvBase, device: torch.device) -> Agent:
     )
     actor = ProbabilisticActor(
         TensorDictModule(
-            nn.Sequential(body, NormalParamExtractor()),
+            nn.Sequential(body, NormalParamExtractor(scale_lb=cfg.sac.scale_lb)),
             in_keys=["observation"],
             out_keys=["loc", "scale"],
         ),

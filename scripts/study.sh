@@ -27,6 +27,10 @@ PY=.venv/bin/python
 export OMP_NUM_THREADS=1 RL_WARNINGS=${RL_WARNINGS:-False}
 JOBS=${STUDY_JOBS:-2}
 COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)
+# the study's SAC runs were trained with the policy's smallest std at tensordict's default 1e-4
+# (the recipe's sac.scale_lb is now TorchRL's sota 0.1): pinned, so that a rerun or a resumed
+# run trains what was measured
+SAC_LB=sac.scale_lb=0.0001
 # part one measured AdaptiveSupport with targets="outside" (its default then; the recipe's
 # ahl_gauss is now the paper's targets="all"): pinned, so that a rerun runs what was measured
 AHL_OUTSIDE="loss=ahl_gauss loss.support.targets=outside"
@@ -42,12 +46,12 @@ q1() {
   )
   for half in 1 10 1000; do
     # shellcheck disable=SC2086  # AHL's two overrides
-    $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" $AHL_OUTSIDE \
+    $PY -m recipes.sac "${COMMON[@]}" "$SAC_LB" "${budget[@]}" $AHL_OUTSIDE \
       "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
-    $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" loss=hl_gauss \
+    $PY -m recipes.sac "${COMMON[@]}" "$SAC_LB" "${budget[@]}" loss=hl_gauss \
       "loss.support.v_min=-$half" "loss.support.v_max=$half" "tag=_pm$half"
   done
-  $PY -m recipes.sac "${COMMON[@]}" "${budget[@]}" "loss=mse,target_scaled"
+  $PY -m recipes.sac "${COMMON[@]}" "$SAC_LB" "${budget[@]}" "loss=mse,target_scaled"
 }
 
 minatar() {  # sweep dir, games, seeds, frames, epsilon decay frames, log, eval, checkpoint every

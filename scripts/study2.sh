@@ -43,9 +43,13 @@ export OMP_NUM_THREADS=1 RL_WARNINGS=${RL_WARNINGS:-False}
 JOBS=${STUDY_JOBS:-2}
 SEEDS=${SEEDS:-0,1,2,3,4}
 COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)
+# the study's SAC runs were trained with the policy's smallest std at tensordict's default 1e-4
+# (the recipe's sac.scale_lb is now TorchRL's sota 0.1): pinned, so that a rerun or a resumed
+# run trains what was measured
+SAC_LB=sac.scale_lb=0.0001
 
 q1_run() {  # the Q1 budget for both tasks, then the cell's own overrides
-  $PY -m recipes.sac "${COMMON[@]}" env=mujoco "env.name=${Q1_ENVS:-Hopper-v5,Walker2d-v5}" \
+  $PY -m recipes.sac "${COMMON[@]}" "$SAC_LB" env=mujoco "env.name=${Q1_ENVS:-Hopper-v5,Walker2d-v5}" \
     "seed=$SEEDS" collector.total_frames=30000 collector.init_random_frames=2000 \
     replay_buffer.size=30000 env.budget.cpu.log_every=500 env.budget.cpu.eval_every=5000 \
     env.budget.cpu.checkpoint_every=10000 logger.eval_episodes=5 "network.hidden=[128,128]" \
@@ -103,7 +107,7 @@ q3_first() {  # the two-sided support placed on the first batch's targets (no in
 q3_pendulum() {  # PENDULUM_LOSSES (a Hydra sweep list) and PENDULUM_SCALES narrow a launch
   local scale
   for scale in ${PENDULUM_SCALES:-1 100 0.01}; do
-    $PY -m recipes.sac "${COMMON[@]}" env=pendulum "env.reward_scale=$scale" "tag=_x$scale" \
+    $PY -m recipes.sac "${COMMON[@]}" "$SAC_LB" env=pendulum "env.reward_scale=$scale" "tag=_x$scale" \
       "loss=${PENDULUM_LOSSES:-mse,hl_gauss,ahl_gauss,two_sided,dysel,target_scaled,simba_v2,running_stats}" \
       "seed=$SEEDS" collector.total_frames=10000 "network.hidden=[128,128]" \
       optim.batch_size=128 env.budget.cpu.eval_every=2500 env.budget.cpu.checkpoint_every=5000 \

@@ -243,6 +243,8 @@ INVALID = [
     ("td3", "td3.noise_clip=-0.5", "td3.noise_clip=-0.5 must be a number >= 0"),
     ("td3", "td3.policy_noise=-0.2", "td3.policy_noise=-0.2 must be a number >= 0"),
     ("sac", "sac.alpha_init=0", "sac.alpha_init=0 must be a number > 0"),
+    ("sac", "sac.scale_lb=0", "sac.scale_lb=0 must be a finite number > 0"),
+    ("sac", "sac.scale_lb=inf", "sac.scale_lb=inf must be a finite number > 0"),
 
 ]
 
@@ -254,6 +256,30 @@ def test_invalid_combinations_fail_before_any_environment(algo, override, messag
         train(cfg, algo, BUILDERS[algo])
     assert message in str(error.value)
     assert not (tmp_path / "run.json").exists()  # nothing ran
+
+
+@pytest.mark.parametrize("scale_lb", [0.1, 0.3])
+def test_the_sac_policy_std_stops_at_sac_scale_lb(scale_lb, tmp_path):
+    """The tanh-Gaussian's standard deviation is never below ``sac.scale_lb`` and reaches it
+    when the network pushes it down (TorchRL's sota SAC: 0.1; the recipe had the extractor's
+    1e-4, which let the policy collapse). The last layer's scale outputs are driven to -1e4."""
+    cfg = tiny("sac", tmp_path, f"sac.scale_lb={scale_lb}")
+    env = make_env(cfg, train=False)
+    try:
+        agent = sac.build(cfg, env, torch.device("cpu"))
+        td = env.reset()
+    finally:
+        env.close()
+    actor = agent.loss.actor_network
+    last = [m for m in actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+    half = last.out_features // 2
+    with torch.no_grad():
+        scale = actor(td.clone())["scale"]
+        assert (scale >= scale_lb).all()
+        last.weight[half:] = 0.0
+        last.bias[half:] = -1e4
+        scale = actor(td.clone())["scale"]
+    torch.testing.assert_close(scale, torch.full_like(scale, scale_lb))
 
 
 @pytest.mark.parametrize("steps", [80, 500])
@@ -688,6 +714,20 @@ def test_only_the_resumable_settings_may_change_on_a_resume(tmp_path):
     for key in refused:
         with pytest.raises(ValueError, match=re.escape(f"{key}=")):
             check_resumable({**saved, key: "changed"}, cfg, tmp_path)
+
+
+def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_old_value(tmp_path):
+    """A SAC checkpoint saved before ``sac.scale_lb`` existed was trained with tensordict's
+    1e-4: it resumes with ``sac.scale_lb=0.0001`` and is refused with the new default."""
+    from recipes.loop import check_resumable, resumable_config
+
+    old = resumable_config(composed("sac", "sac.scale_lb=0.0001"))
+    del old["sac.scale_lb"]
+    check_resumable(old, composed("sac", "sac.scale_lb=0.0001"), tmp_path)
+    with pytest.raises(ValueError, match=re.escape("sac.scale_lb=0.1 (the run has 0.0001)")):
+        check_resumable(old, composed("sac"), tmp_path)
+    dqn = resumable_config(composed("dqn"))
+    check_resumable(dqn, composed("dqn"), tmp_path)  # no SAC key is added to another recipe's
 
 
 @pytest.mark.parametrize("algo,env", [("dqn", "minatar"), ("sac", "mujoco"), ("td3", "dmc")])

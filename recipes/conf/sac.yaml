@@ -12,6 +12,10 @@ network:
   hidden: [256, 256] # actor and critic MLPs
 sac:
   alpha_init: 1.0
+  # the policy's smallest standard deviation (tensordict's NormalParamExtractor, biased softplus):
+  # TorchRL's sota-implementations/sac set 0.1 (network.scale_lb); the extractor's default 1e-4
+  # lets the tanh-Gaussian collapse to near-deterministic actions
+  scale_lb: 0.1
   num_qvalue_nets: 2
 collector:
   frames_per_batch: 50
