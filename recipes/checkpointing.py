@@ -193,6 +193,15 @@ class GracefulExit:
             sys.stdout.flush()
             os._exit(code)
 
+    def _exit_blocked(self) -> None:
+        print(
+            f"{self.name}: the process had not exited {self.grace_s:.0f} s after its checkpoint "
+            "was written; ending it",
+            flush=True,
+        )
+        sys.stderr.flush()
+        os._exit(0)
+
     def finish(self) -> None:
         """Put the previous handlers back; then, if a signal was caught, call the handler that
         was installed for it before (e.g. submitit's requeue, which exits). Where that was the
@@ -205,6 +214,13 @@ class GracefulExit:
         self._previous = {}
         if not self.requested:
             return
+        # the checkpoint is written: what is left is the process's exit (the previous handler,
+        # the interpreter's atexit hooks, multiprocessing's among them, joining the collector's
+        # killed workers' queues and pipes), which a dead worker can block for good, past the
+        # loop's watchdog; grace_s later the process is ended with 0, as the signal asked
+        timer = threading.Timer(self.grace_s, self._exit_blocked)
+        timer.daemon = True
+        timer.start()
         if callable(previous):
             previous(self.signum, None)
         elif previous == signal.SIG_DFL:

@@ -548,7 +548,11 @@ def test_a_signal_to_the_whole_process_group_still_checkpoints_and_exits_cleanly
                             env=ENV, cwd=ROOT, start_new_session=True)
     _wait_for_checkpoint(tmp_path, proc, 400, timeout=600)
     os.killpg(proc.pid, signal.SIGTERM)
-    output = proc.communicate(timeout=300)[0]
+    try:
+        output = proc.communicate(timeout=300)[0]
+    except subprocess.TimeoutExpired:  # report what it printed (a hang once gave nothing)
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail(f"no exit 300 s after SIGTERM; its output:\n{proc.communicate()[0][-3000:]}")
     assert proc.returncode == 0, output[-3000:]
     saved = int((tmp_path / "checkpoints" / "latest").read_text().strip().split("_")[1])
     assert f"SIGTERM: checkpoint written at {saved} frames" in output
@@ -1357,6 +1361,39 @@ def test_a_loop_stuck_waiting_for_a_batch_after_a_signal_is_checkpointed_by_the_
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.splitlines()[0] == "got first"
     assert "checkpointed" in result.stdout and "the loop went on" not in result.stdout
+    assert time.monotonic() - start < 60
+
+
+@pytest.mark.parametrize("previous", ["default", "requeue"])
+def test_an_exit_blocked_after_the_checkpoint_is_ended_by_the_watchdog(previous):
+    """After a caught signal the loop checkpoints and :meth:`GracefulExit.finish` exits; an
+    exit that then blocks for good (here an atexit hook, as multiprocessing's joining a killed
+    worker's queue; the process-group test once hung 300 s with the main thread in a pipe read
+    after its workers had died) is ended with 0 ``grace_s`` later, with the default handler
+    and with a previous handler that exits (submitit's requeue). In a child process."""
+    script = textwrap.dedent(f"""
+        import atexit, os, signal, sys, threading
+        from recipes.checkpointing import GracefulExit
+
+        if {previous!r} == "requeue":
+            signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+        flag = GracefulExit()
+        flag.grace_s = 1.0
+        atexit.register(lambda: (print("exiting", flush=True), threading.Event().wait()))
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert flag.requested
+        print("checkpoint written", flush=True)
+        flag.finish()
+        print("finish returned", flush=True)
+    """)
+    start = time.monotonic()
+    result = subprocess.run([PYTHON, "-c", script], cwd=ROOT, env=ENV, capture_output=True,
+                            text=True, timeout=100)
+    assert result.returncode == 0, result.stderr[-2000:]
+    lines = [line for line in result.stdout.splitlines() if "stopping the process" not in line]
+    assert lines[:2] == ["checkpoint written", "exiting"]
+    assert "had not exited 1 s after its checkpoint was written" in result.stdout
+    assert "finish returned" not in result.stdout
     assert time.monotonic() - start < 60
 
 
