@@ -15,15 +15,29 @@ from torchrl.record.loggers import Logger, get_logger
 from torchrl_ahl import DIAGNOSTIC_KEYS, TARGET_KEYS
 
 
-def make_logger(cfg: DictConfig, run_dir: Path) -> Logger:
-    """TorchRL's logger of ``cfg.logger.backend``, writing under ``run_dir/logs``."""
-    kwargs = {}
+def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None) -> Logger:
+    """TorchRL's logger of ``cfg.logger.backend``, writing under ``run_dir/logs``.
+
+    ``state``, the :func:`logger_state` a resumed run's checkpoint holds, continues that run's
+    W&B run (TorchRL's ``get_logger(state_dict=)``: its id, with ``resume="must"``) instead of
+    starting a new one at every requeue; its directory is this run's, wherever it was before.
+    """
+    kwargs: dict = {}
     if cfg.logger.backend == "wandb":  # TorchRL's get_logger forwards wandb_kwargs only
         config = OmegaConf.to_container(cfg, resolve=True)
         kwargs = dict(wandb_kwargs=dict(project=cfg.logger.project, config=config))
+        if state is not None:
+            kwargs["state_dict"] = {**state, "log_dir": str(run_dir), "exp_name": "logs"}
     return get_logger(
         cfg.logger.backend, logger_name=str(run_dir), experiment_name="logs", **kwargs
     )
+
+
+def logger_state(cfg: DictConfig, logger: Logger) -> dict | None:
+    """What a checkpoint keeps of the logger for :func:`make_logger`: a W&B logger's
+    ``state_dict()`` (its run id and step counters); ``None`` for CSV and TensorBoard, whose
+    logs a resumed run appends to in place (TorchRL's CSV state would hold every scalar)."""
+    return logger.state_dict() if cfg.logger.backend == "wandb" else None
 
 
 def truncate_csv_logs(run_dir: Path, frames: int) -> None:

@@ -37,6 +37,7 @@ from recipes.logs import (
     finished_metrics,
     last_logged_step,
     log_metrics,
+    logger_state,
     loss_metrics,
     make_logger,
     truncate_csv_logs,
@@ -263,7 +264,7 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
         print(f"resumed from {latest} at {frames} frames, {updates} updates", flush=True)
     else:
         truncate_csv_logs(run_dir, 0)  # rows of a start killed before its first checkpoint
-    logger = make_logger(cfg, run_dir)
+    logger = make_logger(cfg, run_dir, None if state is None else state.get("logger"))
     total = int(cfg.collector.total_frames)
     init_random_frames = int(cfg.collector.init_random_frames)
     remaining = total - frames
@@ -352,6 +353,7 @@ def _loop(
                 "collect_policy": agent.collect_policy.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in agent.optimizers.items()},
                 "rng": rng_state(),
+                "logger": logger_state(cfg, logger),
                 "stateful": {k: obj.state_dict() for k, obj in agent.stateful.items()},
                 **(
                     {"reward_scaling": reward_scaling.state_dict()}

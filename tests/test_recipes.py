@@ -316,6 +316,49 @@ def test_wandb_gets_the_project_and_the_config(monkeypatch, tmp_path):
     assert seen["log_dir"] == str(tmp_path)
 
 
+def test_a_resumed_run_continues_its_wandb_run(monkeypatch, tmp_path):
+    """A W&B run resumed from its checkpoint (a requeued SLURM job) logs into the W&B run it
+    started, through TorchRL's logger state (``get_logger(state_dict=)``: the saved id, with
+    ``resume="must"``); a new run directory starts a new one. wandb is not installed here: a
+    stub in its place makes an id when given none, as ``wandb.init`` does, and records every
+    ``wandb.init`` keyword and logged step."""
+    import itertools
+
+    import torchrl.record.loggers.utils as loggers
+
+    made, ids = [], itertools.count()
+
+    class Stub:
+        def __init__(self, log_dir, exp_name, **kwargs):
+            self.id = kwargs.get("id") or f"run{next(ids)}"
+            self.log_dir, self.exp_name, self.steps = log_dir, exp_name, []
+            made.append((kwargs, self))
+
+        def log_scalar(self, name, value, step=None):
+            self.steps.append(step)
+
+        def state_dict(self):
+            return {"exp_name": self.exp_name, "log_dir": self.log_dir,
+                    "local": {"id": self.id, "step_registry": {}}}
+
+        def load_state_dict(self, state):
+            assert state["local"]["id"] == self.id
+            self.loaded = state
+
+    monkeypatch.setattr(loggers, "WandbLogger", Stub)
+    first = tmp_path / "a"
+    train(tiny("sac", first, "logger.backend=wandb"), "sac", sac.build)
+    train(tiny("sac", first, "logger.backend=wandb", "collector.total_frames=300"), "sac",
+          sac.build)
+    train(tiny("sac", tmp_path / "b", "logger.backend=wandb"), "sac", sac.build)
+    (kwargs0, run0), (kwargs1, run1), (kwargs2, run2) = made
+    assert "id" not in kwargs0 and kwargs1["id"] == run0.id == "run0"
+    assert kwargs1["resume"] == "must" and run1.log_dir == str(first)
+    assert run1.loaded["log_dir"] == str(first)
+    assert min(s for s in run1.steps if s is not None) > max(run0.steps)  # it went on
+    assert run2.id not in (run0.id, run1.id) and "id" not in kwargs2
+
+
 @pytest.mark.parametrize(
     "overrides,message",
     [
