@@ -1440,6 +1440,39 @@ def test_an_exit_blocked_after_the_checkpoint_is_ended_by_the_watchdog(previous)
     assert time.monotonic() - start < 60
 
 
+PAPER_RUNS = [
+    ("dqn", ["env=atari", "env.max_episode_steps=200"]),
+    ("dqn", ["env=minatar"]),
+    ("sac", ["env=mujoco", "env.name=Hopper-v5", "env.max_episode_steps=100"]),
+    ("td3", ["env=dmc", "env.max_episode_steps=100"]),
+]
+
+
+@pytest.mark.parametrize("algo,overrides", PAPER_RUNS, ids=lambda v: v if isinstance(v, str)
+                         else v[0].split("=")[1])
+def test_the_paper_preset_trains_checkpoints_and_resumes_shortened(algo, overrides, tmp_path):
+    """``preset=paper`` run, not only composed: its own storage (memmap for Atari), batch size
+    and update schedule, with the horizon, buffer and schedules cut to a few hundred frames;
+    the run checkpoints, and a longer relaunch resumes it."""
+    short = [
+        f"+run_dir={tmp_path}", "preset=paper", "collector.init_random_frames=64",
+        "replay_buffer.size=2000", "env.budget.paper.log_every=100",
+        "env.budget.paper.eval_every=300", "env.budget.paper.checkpoint_every=100",
+        "logger.eval_episodes=1", "logger.progress=false", "network.hidden=[16]",
+        "network.num_bins=11", *overrides,
+    ]
+    with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
+        cfg = compose(config_name=algo, overrides=[*short, "collector.total_frames=200"])
+        longer = compose(config_name=algo, overrides=[*short, "collector.total_frames=400"])
+    paper = composed(algo, "preset=paper", *overrides)
+    assert cfg.optim.batch_size == paper.optim.batch_size  # the preset's, not the cpu one's
+    assert cfg.replay_buffer.storage == paper.replay_buffer.storage
+    assert train(cfg, algo, BUILDERS[algo])["frames"] == 200
+    assert (tmp_path / "checkpoints" / "latest").read_text().strip() == "frames_000000000200"
+    result = train(longer, algo, BUILDERS[algo])
+    assert result["frames"] == 400 and np.isfinite(result["eval/return"])
+
+
 def test_the_recipe_docstrings_list_every_loss_the_recipe_accepts():
     for algo, module in (("dqn", dqn), ("sac", sac), ("td3", td3)):
         listed = module.__doc__.split("Losses (")[1].split(". ")[0]
