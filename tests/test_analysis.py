@@ -67,6 +67,28 @@ def test_iqm_and_bootstrap_against_hand_computation():
     assert lo < x.mean() < hi
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_bootstrap_endpoints_are_the_exact_percentiles_of_the_resampled_means(seed):
+    """The bootstrap distribution worked by hand. Seeds 0, 0, 0, 1: a resample's mean is k / 4
+    with k ~ Binomial(4, 1/4), whose CDF is 0.316, 0.738, 0.949, 0.996, 1 at k = 0..4; the
+    2.5% and 97.5% points are 0 and 0.75. With 2,000 resamples the empirical CDF at 0.5 is
+    0.949 +- 0.005 (one sd), 5 sd below 0.975, so any seed gives exactly these endpoints."""
+    assert report.BOOTSTRAP_SAMPLES >= 2000
+    rng = np.random.default_rng(seed)
+    assert report.bootstrap_ci(np.array([0.0, 0.0, 0.0, 1.0]), rng) == (0.0, 0.75)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_stratified_bootstrap_resamples_within_each_task(seed):
+    """Task A's seeds 0, 0, 0, 1 and task B's 1, 1, 1, 1: resampling within each task, the pooled
+    mean is (k + 4) / 8 with k ~ Binomial(4, 1/4) (as above), so the endpoints are exactly 0.5
+    and 0.875; resampling the eight pooled values instead (k ~ Binomial(8, 5/8)) would put
+    the lower one at 0.25 (its CDF at k = 1, 2 is 0.006, 0.036)."""
+    scores = {"A": np.array([0.0, 0.0, 0.0, 1.0]), "B": np.ones(4)}
+    lo_hi = study_report.stratified_bootstrap(scores, np.mean, np.random.default_rng(seed))
+    assert lo_hi == (0.5, 0.875)
+
+
 def test_report_groups_runs_by_method_and_tag(tmp_path):
     """Runs of one loss with different tags (reward scales, initial intervals) are different
     methods: by run.json's label, or, for runs written before it had one, by its config's tag."""
