@@ -43,7 +43,13 @@ from analysis.report import (  # noqa: E402
     make_report,
     on_common_frames,
 )
-from analysis.study_report import _fmt, _split_tag, fill_blocks, normalised_scores  # noqa: E402
+from analysis.study_report import (  # noqa: E402
+    _fmt,
+    _split_tag,
+    fill_blocks,
+    normalisation_note,
+    normalised_scores,
+)
 
 REPS = 2000  # bootstrap resamples (--reps)
 # decimals of normalised scores: D4RL-normalised returns early in training are near 0.1, where two
@@ -333,7 +339,8 @@ def _aggregate(
         f"\nNot in the aggregate (no complete run yet on some of the {len(tasks)} tasks): "
         f"{', '.join(partial)}.\n" if partial else "") + (
         "\nSeeds beyond the fewest a method has on a task, left out of its aggregate (rliable "
-        f"takes a runs x tasks matrix): {'; '.join(cut)}.\n" if cut else "")
+        f"takes a runs x tasks matrix): {'; '.join(cut)}.\n" if cut else "") + (
+        normalisation_note(tasks))
     plot_profiles(matrices, profiles, f"{title} ({len(tasks)} tasks)", reps)
     return table, scores, tasks
 

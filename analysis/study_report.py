@@ -102,6 +102,26 @@ def stratified_bootstrap(
     return float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
 
 
+def d4rl_reference(task: str) -> tuple[float, float] | None:
+    """D4RL's (random, expert) returns for ``task`` (``algo/Env-vN``), ``None`` without one."""
+    return D4RL_REFERENCE.get(task.split("/", 1)[1].split("-")[0])
+
+
+def normalisation_note(tasks: list[str]) -> str:
+    """The line under an aggregate table saying how each task's scores were normalised: a
+    MuJoCo task without a D4RL reference falls back to its own runs' range, which is not
+    comparable with another study's, and the table says so rather than leave it implied."""
+    d4rl = [t for t in tasks if d4rl_reference(t) is not None]
+    own = [t for t in tasks if d4rl_reference(t) is None]
+    parts = [f"D4RL's random and expert returns on {', '.join(d4rl)}"] if d4rl else []
+    if own:
+        parts.append(
+            "the task's own runs (R_0 their mean first evaluation, R_top the best final "
+            f"return) on {', '.join(own)}"
+        )
+    return f"\nScores normalised by {'; by '.join(parts)}.\n" if parts else ""
+
+
 def normalised_scores(groups) -> dict[str, dict[str, np.ndarray]]:
     """method -> task -> per-seed normalised final scores (see the module docstring)."""
     by_task: dict[str, dict[str, list[Path]]] = defaultdict(dict)
@@ -113,7 +133,7 @@ def normalised_scores(groups) -> dict[str, dict[str, np.ndarray]]:
             m: np.array([v for v in (_last(r, "eval/return") for r in runs) if v is not None])
             for m, runs in methods.items()
         }
-        reference = D4RL_REFERENCE.get(task.split("/", 1)[1].split("-")[0])
+        reference = d4rl_reference(task)
         if reference is not None:
             r0, top = reference
         else:
@@ -163,7 +183,7 @@ def aggregate_table(groups, rng: np.random.Generator) -> str:
     if left:
         lines.append("")
         lines.append("Left out, not on every task: " + "; ".join(left))
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + normalisation_note(tasks)
 
 
 def _split_tag(label: str) -> tuple[str, str]:

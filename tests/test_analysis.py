@@ -485,3 +485,14 @@ def test_the_report_table_takes_the_iqm_not_the_mean(tmp_path):
     row = next(line for line in table.splitlines() if line.startswith("| sac | Toy-v0 | mse"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[3] == "4" and cells[4].startswith("25.8 [") and cells[5] == "1.5"
+
+
+def test_the_aggregate_says_how_each_task_was_normalised():
+    """A MuJoCo task without D4RL reference returns (Swimmer) falls back to its own runs'
+    range, not comparable with another study's: the note under the table says which tasks
+    took which (it was silent)."""
+    note = study_report.normalisation_note(["sac/Hopper-v5", "sac/Swimmer-v5", "dqn/Breakout"])
+    d4rl, own = note.strip().removeprefix("Scores normalised by ").split("; by ")
+    assert d4rl == "D4RL's random and expert returns on sac/Hopper-v5"
+    assert own.endswith("on sac/Swimmer-v5, dqn/Breakout.")
+    assert study_report.d4rl_reference("sac/Hopper-v5") == study_report.D4RL_REFERENCE["Hopper"]
