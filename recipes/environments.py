@@ -9,6 +9,8 @@ and ``dmc`` (DMControl through TorchRL's ``DMControlEnv``).
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from omegaconf import DictConfig
 from torchrl.envs import (
@@ -33,6 +35,24 @@ from torchrl.envs import (
 )
 
 ENV_KINDS = ("gym", "dmc", "minatar", "atari")
+
+
+def _mujoco_warning(message: str) -> None:
+    warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+
+def route_mujoco_warnings() -> None:
+    """MuJoCo's warnings (DMControl's models compile with a deprecated attribute) go through
+    Python's ``warnings`` instead of MuJoCo's default handler, which appends them to
+    ``MUJOCO_LOG.TXT`` in the working directory (a SLURM job's submit directory, the user's
+    checkout). Set for the process that builds the environment (each worker process builds its
+    own); a no-op without MuJoCo."""
+    try:
+        import mujoco
+    except ImportError:
+        return
+    if mujoco.get_mju_user_warning() is not _mujoco_warning:
+        mujoco.set_mju_user_warning(_mujoco_warning)
 
 
 def _atari_base(cfg_env: DictConfig) -> EnvBase:
@@ -79,9 +99,11 @@ def make_env(cfg: DictConfig, *, train: bool, device: torch.device | str = "cpu"
     limit = {"max_episode_steps": int(e.max_episode_steps)} if e.get("max_episode_steps") else {}
     if e.kind == "gym":
         base = GymEnv(e.name, device=device, **limit)
+        route_mujoco_warnings()  # Gymnasium's MuJoCo tasks
         transforms += [DoubleToFloat()]
     elif e.kind == "dmc":
         base = DMControlEnv(e.domain, e.task, device=device)
+        route_mujoco_warnings()  # after dm_control's import, which sets its own handler
         keys = [k for k in base.observation_spec.keys() if k != "observation"]
         transforms += [CatTensors(in_keys=keys, out_key="observation"), DoubleToFloat()]
     elif e.kind == "minatar":

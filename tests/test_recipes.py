@@ -282,6 +282,25 @@ def test_the_sac_policy_std_stops_at_sac_scale_lb(scale_lb, tmp_path):
     torch.testing.assert_close(scale, torch.full_like(scale, scale_lb))
 
 
+@pytest.mark.parametrize("algo,env", [("td3", ["env=dmc"]),
+                                      ("sac", ["env=mujoco", "env.name=Hopper-v5"])])
+def test_mujoco_warnings_become_python_warnings_not_a_log_file_in_the_cwd(algo, env,
+                                                                          monkeypatch, tmp_path):
+    """Building a DMControl or Gymnasium MuJoCo environment routes MuJoCo's warnings through
+    ``warnings``: MuJoCo's default handler appended them to ``MUJOCO_LOG.TXT`` in the working
+    directory (the checkout, a SLURM job's submit directory), dm_control's to absl's log. A
+    model with a deprecated compiler attribute makes MuJoCo warn."""
+    import mujoco
+
+    monkeypatch.chdir(tmp_path)
+    make_env(tiny(algo, tmp_path, *env), train=False).close()
+    xml = ('<mujoco><compiler settotalmass="1"/><worldbody><body><freejoint/><geom size="1"/>'
+           "</body></worldbody></mujoco>")
+    with pytest.warns(RuntimeWarning, match="MuJoCo: compiler attribute 'settotalmass'"):
+        mujoco.MjModel.from_xml_string(xml)
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
 @pytest.mark.parametrize("steps", [80, 500])
 def test_max_episode_steps_sets_the_episode_length_both_ways(steps, tmp_path):
     """``env.max_episode_steps`` longer than Gymnasium's registered limit (Pendulum's 200)
