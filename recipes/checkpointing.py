@@ -12,6 +12,7 @@ import shutil
 import signal
 import sys
 import threading
+import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -127,6 +128,8 @@ class GracefulExit:
         #: called by :meth:`_stuck` to write the checkpoint (the loop sets it)
         self.checkpoint: Callable[[], None] | None = None
         self._previous: dict[int, object] = {}
+        #: the status :meth:`_watch_exit` ends a blocked exit with
+        self.exit_code = 0
         for sig in self.signals():
             try:
                 self._previous[sig] = signal.signal(sig, self._handle)
@@ -193,14 +196,27 @@ class GracefulExit:
             sys.stdout.flush()
             os._exit(code)
 
-    def _exit_blocked(self) -> None:
+    def _watch_exit(self) -> None:
+        """Started by :meth:`finish` after a caught signal, the checkpoint written. Once the
+        main thread stops (the interpreter's shutdown: joining threads, atexit hooks such as
+        multiprocessing's joining a dead worker's queue), the process gets ``grace_s`` to end
+        and is then ended with the status it was exiting with. If the main thread goes on
+        instead (its ``SystemExit`` caught: a test, a launcher running its next job in this
+        process), nothing is done."""
+        main = threading.main_thread()
+        deadline = time.monotonic() + self.grace_s
+        while main.is_alive():
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.1)
+        time.sleep(self.grace_s)
         print(
             f"{self.name}: the process had not exited {self.grace_s:.0f} s after its checkpoint "
             "was written; ending it",
             flush=True,
         )
         sys.stderr.flush()
-        os._exit(0)
+        os._exit(self.exit_code)
 
     def finish(self) -> None:
         """Put the previous handlers back; then, if a signal was caught, call the handler that
@@ -214,15 +230,19 @@ class GracefulExit:
         self._previous = {}
         if not self.requested:
             return
-        # the checkpoint is written: what is left is the process's exit (the previous handler,
-        # the interpreter's atexit hooks, multiprocessing's among them, joining the collector's
-        # killed workers' queues and pipes), which a dead worker can block for good, past the
-        # loop's watchdog; grace_s later the process is ended with 0, as the signal asked
-        timer = threading.Timer(self.grace_s, self._exit_blocked)
-        timer.daemon = True
-        timer.start()
+        # the checkpoint is written: what is left is the process's exit, which a dead worker
+        # can block for good past the loop's watchdog (see _watch_exit)
+        watch = threading.Thread(target=self._watch_exit, daemon=True)
         if callable(previous):
-            previous(self.signum, None)
+            try:
+                previous(self.signum, None)
+            except SystemExit as done:  # submitit's requeue: the status it exits with
+                self.exit_code = (
+                    done.code if isinstance(done.code, int) else int(done.code is not None)
+                )
+                watch.start()
+                raise
         elif previous == signal.SIG_DFL:
             print(f"{self.name}: stopping the process (and any sweep it runs)", flush=True)
+            watch.start()
             raise SystemExit(0)

@@ -1426,37 +1426,65 @@ def test_a_loop_stuck_waiting_for_a_batch_after_a_signal_is_checkpointed_by_the_
     assert time.monotonic() - start < 60
 
 
-@pytest.mark.parametrize("previous", ["default", "requeue"])
-def test_an_exit_blocked_after_the_checkpoint_is_ended_by_the_watchdog(previous):
+_EXIT_SCRIPT = """
+import atexit, os, signal, sys, threading, time
+from recipes.checkpointing import GracefulExit
+
+previous, after = {previous!r}, {after!r}
+if previous == "requeue":  # submitit's handler requeues, then exits with its own status
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(3))
+elif previous == "returns":
+    signal.signal(signal.SIGTERM, lambda *_: print("handled", flush=True))
+flag = GracefulExit()
+flag.grace_s = 1.0
+atexit.register(lambda: (print("exiting", flush=True), threading.Event().wait()))
+os.kill(os.getpid(), signal.SIGTERM)
+assert flag.requested
+print("checkpoint written", flush=True)
+try:
+    flag.finish()
+except SystemExit:
+    if after == "exit":
+        raise
+print("went on", flush=True)
+time.sleep(3)  # three grace periods: the process lives on
+print("still alive", flush=True)
+os._exit(7)
+"""
+
+
+def _exit_script(previous: str, after: str = "exit") -> subprocess.CompletedProcess:
+    return subprocess.run([PYTHON, "-c", _EXIT_SCRIPT.format(previous=previous, after=after)],
+                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=100)
+
+
+@pytest.mark.parametrize("previous,status", [("default", 0), ("requeue", 3)])
+def test_an_exit_blocked_after_the_checkpoint_is_ended_by_the_watchdog(previous, status):
     """After a caught signal the loop checkpoints and :meth:`GracefulExit.finish` exits; an
     exit that then blocks for good (here an atexit hook, as multiprocessing's joining a killed
     worker's queue; the process-group test once hung 300 s with the main thread in a pipe read
-    after its workers had died) is ended with 0 ``grace_s`` later, with the default handler
-    and with a previous handler that exits (submitit's requeue). In a child process."""
-    script = textwrap.dedent(f"""
-        import atexit, os, signal, sys, threading
-        from recipes.checkpointing import GracefulExit
-
-        if {previous!r} == "requeue":
-            signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-        flag = GracefulExit()
-        flag.grace_s = 1.0
-        atexit.register(lambda: (print("exiting", flush=True), threading.Event().wait()))
-        os.kill(os.getpid(), signal.SIGTERM)
-        assert flag.requested
-        print("checkpoint written", flush=True)
-        flag.finish()
-        print("finish returned", flush=True)
-    """)
+    after its workers had died) is ended ``grace_s`` later with the status it was exiting with
+    (0 after the default handler; a requeueing handler's own). In a child process."""
     start = time.monotonic()
-    result = subprocess.run([PYTHON, "-c", script], cwd=ROOT, env=ENV, capture_output=True,
-                            text=True, timeout=100)
-    assert result.returncode == 0, result.stderr[-2000:]
+    result = _exit_script(previous)
+    assert result.returncode == status, result.stderr[-2000:]
     lines = [line for line in result.stdout.splitlines() if "stopping the process" not in line]
     assert lines[:2] == ["checkpoint written", "exiting"]
     assert "had not exited 1 s after its checkpoint was written" in result.stdout
-    assert "finish returned" not in result.stdout
+    assert "went on" not in result.stdout
     assert time.monotonic() - start < 60
+
+
+@pytest.mark.parametrize("previous,after", [("returns", "exit"), ("default", "caught"),
+                                            ("requeue", "caught")])
+def test_a_process_that_goes_on_after_finish_is_not_ended_by_the_watchdog(previous, after):
+    """A previous handler that returns, or a ``SystemExit`` the caller catches (a test calling
+    ``train()`` in-process, a launcher running its next job in the same process): the process
+    goes on, and the exit watchdog leaves it alone (it ended such a process 15 s later)."""
+    result = _exit_script(previous, after)
+    assert result.returncode == 7, result.stdout + result.stderr[-2000:]
+    assert "went on" in result.stdout and "still alive" in result.stdout
+    assert "had not exited" not in result.stdout
 
 
 PAPER_RUNS = [
