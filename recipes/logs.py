@@ -21,23 +21,38 @@ def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None) -> Lo
     ``state``, the :func:`logger_state` a resumed run's checkpoint holds, continues that run's
     W&B run (TorchRL's ``get_logger(state_dict=)``: its id, with ``resume="must"``) instead of
     starting a new one at every requeue; its directory is this run's, wherever it was before.
+    A run resumed into another ``logger.project`` starts a new W&B run there (the saved one is
+    not in that project, and ``resume="must"`` would fail).
     """
     kwargs: dict = {}
     if cfg.logger.backend == "wandb":  # TorchRL's get_logger forwards wandb_kwargs only
         config = OmegaConf.to_container(cfg, resolve=True)
         kwargs = dict(wandb_kwargs=dict(project=cfg.logger.project, config=config))
         if state is not None:
-            kwargs["state_dict"] = {**state, "log_dir": str(run_dir), "exp_name": "logs"}
+            saved = dict(state)
+            project = saved.pop("project", cfg.logger.project)
+            if project == cfg.logger.project:
+                kwargs["state_dict"] = {**saved, "log_dir": str(run_dir), "exp_name": "logs"}
+            else:
+                print(
+                    f"logger.project={cfg.logger.project}: a new W&B run (the run's W&B run is "
+                    f"in project {project})",
+                    flush=True,
+                )
     return get_logger(
         cfg.logger.backend, logger_name=str(run_dir), experiment_name="logs", **kwargs
     )
 
 
-def logger_state(cfg: DictConfig, logger: Logger) -> dict | None:
+def logger_state(cfg: DictConfig, logger: Logger, carried: dict | None = None) -> dict | None:
     """What a checkpoint keeps of the logger for :func:`make_logger`: a W&B logger's
-    ``state_dict()`` (its run id and step counters); ``None`` for CSV and TensorBoard, whose
-    logs a resumed run appends to in place (TorchRL's CSV state would hold every scalar)."""
-    return logger.state_dict() if cfg.logger.backend == "wandb" else None
+    ``state_dict()`` (its run id and step counters) and project. On CSV or TensorBoard, whose
+    logs a resumed run appends to in place (TorchRL's CSV state would hold every scalar), the
+    W&B state the run resumed with, ``carried``: a session on another backend in between does
+    not lose the W&B run."""
+    if cfg.logger.backend != "wandb":
+        return carried
+    return {**logger.state_dict(), "project": cfg.logger.project}
 
 
 def truncate_csv_logs(run_dir: Path, frames: int) -> None:

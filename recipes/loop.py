@@ -8,7 +8,7 @@ script.
 
 from __future__ import annotations
 
-import fnmatch
+import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -264,7 +264,8 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
         print(f"resumed from {latest} at {frames} frames, {updates} updates", flush=True)
     else:
         truncate_csv_logs(run_dir, 0)  # rows of a start killed before its first checkpoint
-    logger = make_logger(cfg, run_dir, None if state is None else state.get("logger"))
+    saved_logger = None if state is None else state.get("logger")
+    logger = make_logger(cfg, run_dir, saved_logger)
     total = int(cfg.collector.total_frames)
     init_random_frames = int(cfg.collector.init_random_frames)
     remaining = total - frames
@@ -290,6 +291,7 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
             logger,
             b,
             device,
+            saved_logger,
             exit_flag=exit_flag,
             frames=frames,
             updates=updates,
@@ -320,6 +322,7 @@ def _loop(
     logger: Any,
     b: Any,
     device: Any,
+    saved_logger: dict | None,
     *,
     exit_flag: GracefulExit,
     frames: int,
@@ -353,7 +356,7 @@ def _loop(
                 "collect_policy": agent.collect_policy.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in agent.optimizers.items()},
                 "rng": rng_state(),
-                "logger": logger_state(cfg, logger),
+                "logger": logger_state(cfg, logger, saved_logger),
                 "stateful": {k: obj.state_dict() for k, obj in agent.stateful.items()},
                 **(
                     {"reward_scaling": reward_scaling.state_dict()}
@@ -495,8 +498,18 @@ def resumable_config(cfg: DictConfig) -> dict[str, object]:
     return flat
 
 
+def _pattern(glob: str) -> re.Pattern:
+    """``RESUMABLE_CHANGES``'s globs: a ``*`` inside stands for one dotted segment (an
+    environment's budget), a final ``*`` for the rest of the key (a whole section)."""
+    head, star, _ = glob.rpartition("*") if glob.endswith("*") else (glob, "", "")
+    return re.compile(re.escape(head).replace(r"\*", "[^.]+") + (".+" if star else "") + "$")
+
+
+_RESUMABLE = [_pattern(glob) for glob in RESUMABLE_CHANGES]
+
+
 def _may_change(key: str) -> bool:
-    return any(fnmatch.fnmatchcase(key, pattern) for pattern in RESUMABLE_CHANGES)
+    return any(pattern.match(key) for pattern in _RESUMABLE)
 
 
 def check_resumable(saved: dict | None, cfg: DictConfig, checkpoint: Path) -> None:

@@ -366,16 +366,26 @@ def test_a_resumed_run_continues_its_wandb_run(monkeypatch, tmp_path):
 
     monkeypatch.setattr(loggers, "WandbLogger", Stub)
     first = tmp_path / "a"
-    train(tiny("sac", first, "logger.backend=wandb"), "sac", sac.build)
-    train(tiny("sac", first, "logger.backend=wandb", "collector.total_frames=300"), "sac",
-          sac.build)
-    train(tiny("sac", tmp_path / "b", "logger.backend=wandb"), "sac", sac.build)
-    (kwargs0, run0), (kwargs1, run1), (kwargs2, run2) = made
-    assert "id" not in kwargs0 and kwargs1["id"] == run0.id == "run0"
-    assert kwargs1["resume"] == "must" and run1.log_dir == str(first)
-    assert run1.loaded["log_dir"] == str(first)
+
+    def session(frames, *overrides, run_dir=first):
+        cfg = tiny("sac", run_dir, f"collector.total_frames={frames}", *overrides)
+        train(cfg, "sac", sac.build)
+
+    session(150, "logger.backend=wandb")
+    session(300, "logger.backend=wandb")
+    session(450, "logger.backend=csv")  # a session on another backend keeps the W&B state
+    session(600, "logger.backend=wandb")
+    session(750, "logger.backend=wandb", "logger.project=elsewhere")
+    session(150, "logger.backend=wandb", run_dir=tmp_path / "b")
+    (kw0, run0), (kw1, run1), (kw3, run3), (kw4, run4), (kw5, run5) = made
+    assert "id" not in kw0 and kw1["id"] == kw3["id"] == run0.id == "run0"
+    assert kw1["resume"] == kw3["resume"] == "must" and run1.log_dir == str(first)
+    assert run1.loaded["log_dir"] == str(first) and "project" not in run1.loaded
     assert min(s for s in run1.steps if s is not None) > max(run0.steps)  # it went on
-    assert run2.id not in (run0.id, run1.id) and "id" not in kwargs2
+    assert min(s for s in run3.steps if s is not None) > 450
+    # another project: the saved run is not there (resume="must" would fail), a new one
+    assert "id" not in kw4 and kw4["project"] == "elsewhere" and run4.id == "run1"
+    assert "id" not in kw5 and run5.id == "run2"  # a new run directory, a new W&B run
 
 
 @pytest.mark.parametrize(
@@ -776,7 +786,8 @@ def test_only_the_resumable_settings_may_change_on_a_resume(tmp_path):
     }
     check_resumable({**saved, **{k: f"{v}x" for k, v in allowed.items()}}, cfg, tmp_path)
     refused = ["optim.lr", "loss.support.num_bins", "env.budget.cpu.buffer_size",
-               "collector.total_frames_per_batch", "compiled"]
+               "collector.total_frames_per_batch", "compiled", "env.budget.cpu.x.total_frames",
+               "env.budget.total_frames"]
     for key in refused:
         with pytest.raises(ValueError, match=re.escape(f"{key}=")):
             check_resumable({**saved, key: "changed"}, cfg, tmp_path)
@@ -1487,20 +1498,24 @@ def test_a_process_that_goes_on_after_finish_is_not_ended_by_the_watchdog(previo
     assert "had not exited" not in result.stdout
 
 
+# each environment's paper preset: batch size, storage, updates per collected frame
 PAPER_RUNS = [
-    ("dqn", ["env=atari", "env.max_episode_steps=200"]),
-    ("dqn", ["env=minatar"]),
-    ("sac", ["env=mujoco", "env.name=Hopper-v5", "env.max_episode_steps=100"]),
-    ("td3", ["env=dmc", "env.max_episode_steps=100"]),
+    ("dqn", ["env=atari", "env.max_episode_steps=200"], (32, "memmap", 1 / 4)),
+    ("dqn", ["env=minatar"], (32, "tensor", 1)),
+    ("sac", ["env=mujoco", "env.name=Hopper-v5", "env.max_episode_steps=100"],
+     (256, "tensor", 1)),
+    ("td3", ["env=dmc", "env.max_episode_steps=100"], (256, "tensor", 1)),
 ]
 
 
-@pytest.mark.parametrize("algo,overrides", PAPER_RUNS, ids=lambda v: v if isinstance(v, str)
-                         else v[0].split("=")[1])
-def test_the_paper_preset_trains_checkpoints_and_resumes_shortened(algo, overrides, tmp_path):
+@pytest.mark.parametrize("algo,overrides,expected", PAPER_RUNS,
+                         ids=["atari", "minatar", "mujoco", "dmc"])
+def test_the_paper_preset_trains_checkpoints_and_resumes_shortened(algo, overrides, expected,
+                                                                   tmp_path, capsys):
     """``preset=paper`` run, not only composed: its own storage (memmap for Atari), batch size
-    and update schedule, with the horizon, buffer and schedules cut to a few hundred frames;
-    the run checkpoints, and a longer relaunch resumes it."""
+    and update schedule (MinAtar: one update per frame, Young & Tian 2019; Atari: one per 4),
+    with the horizon, buffer and schedules cut to a few hundred frames; the run checkpoints,
+    and a longer relaunch resumes it."""
     short = [
         f"+run_dir={tmp_path}", "preset=paper", "collector.init_random_frames=64",
         "replay_buffer.size=2000", "env.budget.paper.log_every=100",
@@ -1511,12 +1526,16 @@ def test_the_paper_preset_trains_checkpoints_and_resumes_shortened(algo, overrid
     with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
         cfg = compose(config_name=algo, overrides=[*short, "collector.total_frames=200"])
         longer = compose(config_name=algo, overrides=[*short, "collector.total_frames=400"])
-    paper = composed(algo, "preset=paper", *overrides)
-    assert cfg.optim.batch_size == paper.optim.batch_size  # the preset's, not the cpu one's
-    assert cfg.replay_buffer.storage == paper.replay_buffer.storage
+    batch, storage, per_frame = expected
+    assert (cfg.optim.batch_size, cfg.replay_buffer.storage) == (batch, storage)
+    assert cfg.optim.updates_per_batch / cfg.collector.frames_per_batch == per_frame
     assert train(cfg, algo, BUILDERS[algo])["frames"] == 200
     assert (tmp_path / "checkpoints" / "latest").read_text().strip() == "frames_000000000200"
+    if storage == "memmap":  # the buffer lives on disk, in the run directory
+        assert any(tmp_path.rglob("*.memmap"))
+    capsys.readouterr()
     result = train(longer, algo, BUILDERS[algo])
+    assert "at 200 frames" in capsys.readouterr().out
     assert result["frames"] == 400 and np.isfinite(result["eval/return"])
 
 
