@@ -480,7 +480,16 @@ RESUMABLE_CHANGES = (
 
 #: settings added after checkpoints began to save their config, with the value the runs of such
 #: checkpoints were trained with: a checkpoint without the key is compared with that value
-SETTINGS_ADDED: dict[str, object] = {"sac.scale_lb": 1e-4}
+SETTINGS_ADDED: dict[str, object] = {
+    "sac.scale_lb": 1e-4,
+    # every support field in its loss's config (2026-12-18), at the class defaults it ran with
+    "loss.support.encoding": "hl_gauss",
+    "loss.support.symlog": False,
+    "loss.support.centre_momentum": 0.01,
+    "loss.support.initial_lambda": 0.0,
+    "loss.support.grad_sigmas": 1.0,
+    "loss.support.sigma_ratio": 0.75,
+}
 
 
 def resumable_config(cfg: DictConfig) -> dict[str, object]:

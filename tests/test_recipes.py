@@ -793,6 +793,45 @@ def test_only_the_resumable_settings_may_change_on_a_resume(tmp_path):
             check_resumable({**saved, key: "changed"}, cfg, tmp_path)
 
 
+@pytest.mark.parametrize("loss", sorted(p.stem for p in (RECIPES / "conf" / "loss").glob("*.yaml")))
+def test_every_support_field_is_in_its_loss_config(loss, tmp_path):
+    """README: "any field of a support is an override". Each constructor argument of the
+    loss's support class is in its config, so ``loss.support.<field>=`` works without Hydra's
+    ``+`` (``loss.support.centre_momentum=0.05`` failed: not in struct), and a support built
+    from the config gets the config's value."""
+    import inspect
+
+    from hydra.utils import instantiate
+
+    cfg = composed("dqn" if loss == "c51" else "sac", f"loss={loss}")
+    if cfg.loss.support is None:
+        return
+    target = instantiate({"_target_": "hydra.utils.get_class", "path": cfg.loss.support._target_})
+    fields = [name for name, p in inspect.signature(target.__init__).parameters.items()
+              if name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+    assert sorted(set(cfg.loss.support) - {"_target_"}) == sorted(fields)
+    if "symlog" in fields and not cfg.loss.support.symlog:  # an override reaches the support
+        cfg = composed("sac", f"loss={loss}", "loss.support.symlog=true",
+                       "loss.support.v_max=2.0")
+        assert instantiate(cfg.loss.support).symlog
+
+
+def test_a_checkpoint_from_before_the_support_fields_were_listed_resumes():
+    """Runs saved before the configs listed every support field ran with the class defaults
+    (SETTINGS_ADDED): such a checkpoint resumes with today's config."""
+    from recipes.loop import check_resumable, resumable_config
+
+    added = {"ahl_gauss": ["centre_momentum", "encoding", "symlog"],
+             "dysel": ["initial_lambda", "grad_sigmas", "encoding", "symlog"],
+             "two_hot": ["sigma_ratio"], "two_sided": ["encoding", "symlog"]}
+    for loss, fields in added.items():
+        cfg = composed("sac", f"loss={loss}")
+        old = {k: v for k, v in resumable_config(cfg).items()
+               if k.removeprefix("loss.support.") not in fields}
+        check_resumable({**old, "sac.scale_lb": 1e-4}, composed("sac", f"loss={loss}",
+                                                                "sac.scale_lb=0.0001"), Path("."))
+
+
 def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_old_value(tmp_path):
     """A SAC checkpoint saved before ``sac.scale_lb`` existed was trained with tensordict's
     1e-4: it resumes with ``sac.scale_lb=0.0001`` and is refused with the new default."""

@@ -13,3 +13,6 @@ support:
   max_grad: 1.0
   targets: all
   track_centre: false
+  centre_momentum: 0.01
+  encoding: hl_gauss
+  symlog: false

@@ -12,3 +12,7 @@ support:
   epsilon: 0.005
   lr: 0.001
   dual_lr: 0.001
+  initial_lambda: 0.0
+  grad_sigmas: 1.0
+  encoding: hl_gauss
+  symlog: false

@@ -7,3 +7,5 @@ support:
   v_max: 10.0
   num_bins: ${network.num_bins}
   sigma_ratio: 0.75
+  encoding: hl_gauss
+  symlog: false

@@ -7,3 +7,5 @@ support:
   num_bins: ${network.num_bins}
   sigma_ratio: 0.75
   gamma: ${optim.gamma}
+  encoding: hl_gauss
+  symlog: false

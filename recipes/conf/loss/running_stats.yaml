@@ -8,3 +8,5 @@ support:
   sigma_ratio: 0.75
   k: 3.0
   momentum: 0.01
+  encoding: hl_gauss
+  symlog: false

@@ -9,6 +9,8 @@ support:
   v_max: 5.0
   num_bins: ${network.num_bins}
   sigma_ratio: 0.75
+  encoding: hl_gauss
+  symlog: false
 reward_scaling:
   _target_: torchrl_ahl.rewards.SimbaV2RewardScaling
   gamma: ${optim.gamma}

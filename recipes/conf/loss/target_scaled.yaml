@@ -7,3 +7,5 @@ support:
   num_bins: ${network.num_bins}
   sigma_ratio: 0.75
   eta: 1.1
+  encoding: hl_gauss
+  symlog: false

@@ -8,3 +8,4 @@ support:
   num_bins: ${network.num_bins}
   encoding: two_hot
   symlog: true
+  sigma_ratio: 0.75

@@ -16,3 +16,5 @@ support:
   shrink_slack: 0.02
   patience: 1000
   initial: interval
+  encoding: hl_gauss
+  symlog: false
