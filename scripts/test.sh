@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The test command: sets up the environment, lints, and runs the whole suite (regression runs
-# included) on every core (pytest-xdist; TEST_WORKERS=1 runs it in one process), one torch
-# thread per worker so that the workers do not oversubscribe the cores. Extra arguments go to
-# pytest.
+# included) on every core (pytest-xdist; TEST_WORKERS=0 runs it in this process, for -s or
+# --pdb), one torch thread per worker so that the workers do not oversubscribe the cores. Extra
+# arguments go to pytest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
