@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
@@ -112,3 +113,14 @@ def test_room_to_compile_lets_each_of_many_updates_compile_its_own_frames():
     with room_to_compile(2):
         assert graphs(tags) == 12
     assert torch._dynamo.config.recompile_limit == limit
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="the README's GPU benchmark line "
+                    "(--device cuda, CUDA graphs) needs a CUDA device; this machine has none")
+def test_the_gpu_line_times_every_mode_on_cuda(capsys):
+    """``--device cuda --modes eager,compiled,cudagraphs`` (the README's GPU command), tiny."""
+    out = bench.main(["--device", "cuda", "--algos", "sac", "--losses", "mse,ahl_gauss",
+                      "--modes", "eager,compiled,cudagraphs", "--rounds", "2", "--frames", "50",
+                      "--warmup", "1", "--set", *TINY])
+    rows = [line for line in out.splitlines() if line.startswith("| sac")]
+    assert {row.split(" | ")[2] for row in rows} == {"eager", "compiled", "cudagraphs"}

@@ -1334,6 +1334,36 @@ def test_cudagraph_update_matches_the_eager_update(algo, tmp_path):
     assert train(cfg, algo, BUILDERS[algo])["frames"] == cfg.collector.total_frames
 
 
+@pytest.mark.parametrize("cuda", [True, False])
+def test_compile_mode_defaults_as_torchrls_sota_scripts(cuda, monkeypatch, tmp_path):
+    """README: ``compile.enabled=true`` compiles with ``reduce-overhead`` (inductor's CUDA
+    graphs) on CUDA, with ``default`` together with ``compile.cudagraphs=true`` (one capture,
+    not two) and on the CPU; ``compile.mode`` wins. Whether CUDA exists is patched, so this runs
+    on any machine (the compiled CUDA runs themselves are the skipped test above)."""
+    from recipes.compiling import compile_mode
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    on = ["compile.enabled=true"]
+    assert compile_mode(tiny("sac", tmp_path, *on, "device=cuda")) == (
+        "reduce-overhead" if cuda else "default")
+    assert compile_mode(tiny("sac", tmp_path, *on, "device=cuda",
+                             "compile.cudagraphs=true")) == "default"
+    assert compile_mode(tiny("sac", tmp_path, *on, "device=cpu")) == "default"
+    assert compile_mode(tiny("sac", tmp_path, *on, "device=cuda",
+                             "compile.mode=max-autotune")) == "max-autotune"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="compiling and capturing the update "
+                    "on CUDA needs a CUDA device; this machine has none")
+@pytest.mark.parametrize("algo", ["dqn", "sac", "td3"])
+def test_the_readmes_gpu_recipe_compiles_and_captures_and_runs(algo, tmp_path):
+    """The README's GPU line, ``compile.enabled=true compile.cudagraphs=true device=cuda``:
+    the compiled update inside the captured graph trains a short run to its end."""
+    cfg = tiny(algo, tmp_path, "device=cuda", "compile.enabled=true", "compile.cudagraphs=true")
+    result = train(cfg, algo, BUILDERS[algo])
+    assert result["frames"] == cfg.collector.total_frames and np.isfinite(result["eval/return"])
+
+
 def test_a_resumed_run_keeps_the_target_copy_schedule_and_the_evaluation_episodes(
     tmp_path, monkeypatch
 ):
