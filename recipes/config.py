@@ -112,7 +112,7 @@ def check_schedules(cfg: DictConfig, algo: str) -> None:
         if not number or not 0 < value < math.inf:
             raise ValueError(
                 f"sac.scale_lb={value} must be a finite number > 0 (the policy's smallest "
-                "standard deviation; TorchRL's sota SAC uses 0.1)"
+                "standard deviation before the tanh; the default is 1e-4, TorchRL's sota SAC's 0.1)"
             )
     if cfg.loss.name == "c51":
         atoms, low, high = cfg.loss.num_atoms, cfg.loss.v_min, cfg.loss.v_max

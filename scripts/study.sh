@@ -28,7 +28,7 @@ export OMP_NUM_THREADS=1 RL_WARNINGS=${RL_WARNINGS:-False}
 JOBS=${STUDY_JOBS:-2}
 COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)
 # the study's SAC runs were trained with the policy's smallest std at tensordict's default 1e-4
-# (the recipe's sac.scale_lb is now TorchRL's sota 0.1): pinned, so that a rerun or a resumed
+# (the recipe's default; TorchRL's sota uses 0.1): pinned, so that a rerun or a resumed
 # run trains what was measured
 SAC_LB=sac.scale_lb=0.0001
 # part one measured AdaptiveSupport with targets="outside" (its default then; the recipe's

@@ -44,7 +44,7 @@ JOBS=${STUDY_JOBS:-2}
 SEEDS=${SEEDS:-0,1,2,3,4}
 COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)
 # the study's SAC runs were trained with the policy's smallest std at tensordict's default 1e-4
-# (the recipe's sac.scale_lb is now TorchRL's sota 0.1): pinned, so that a rerun or a resumed
+# (the recipe's default; TorchRL's sota uses 0.1): pinned, so that a rerun or a resumed
 # run trains what was measured
 SAC_LB=sac.scale_lb=0.0001
 

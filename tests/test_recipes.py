@@ -261,8 +261,8 @@ def test_invalid_combinations_fail_before_any_environment(algo, override, messag
 @pytest.mark.parametrize("scale_lb", [0.1, 0.3])
 def test_the_sac_policy_std_stops_at_sac_scale_lb(scale_lb, tmp_path):
     """The tanh-Gaussian's standard deviation is never below ``sac.scale_lb`` and reaches it
-    when the network pushes it down (TorchRL's sota SAC: 0.1; the recipe had the extractor's
-    1e-4, which let the policy collapse). The last layer's scale outputs are driven to -1e4."""
+    when the network pushes it down (the setting was not passed: the extractor's 1e-4 always;
+    TorchRL's sota SAC uses 0.1). The last layer's scale outputs are driven to -1e4."""
     cfg = tiny("sac", tmp_path, f"sac.scale_lb={scale_lb}")
     env = make_env(cfg, train=False)
     try:
@@ -834,14 +834,15 @@ def test_a_checkpoint_from_before_the_support_fields_were_listed_resumes():
 
 def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_old_value(tmp_path):
     """A SAC checkpoint saved before ``sac.scale_lb`` existed was trained with tensordict's
-    1e-4: it resumes with ``sac.scale_lb=0.0001`` and is refused with the new default."""
+    1e-4: it resumes with ``sac.scale_lb=0.0001`` (the default) and is refused with 0.1."""
     from recipes.loop import check_resumable, resumable_config
 
     old = resumable_config(composed("sac", "sac.scale_lb=0.0001"))
     del old["sac.scale_lb"]
     check_resumable(old, composed("sac", "sac.scale_lb=0.0001"), tmp_path)
     with pytest.raises(ValueError, match=re.escape("sac.scale_lb=0.1 (the run has 0.0001)")):
-        check_resumable(old, composed("sac"), tmp_path)
+        check_resumable(old, composed("sac", "sac.scale_lb=0.1"), tmp_path)
+    check_resumable(old, composed("sac"), tmp_path)
     dqn = resumable_config(composed("dqn"))
     check_resumable(dqn, composed("dqn"), tmp_path)  # no SAC key is added to another recipe's
 

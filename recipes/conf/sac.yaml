@@ -12,10 +12,10 @@ network:
   hidden: [256, 256] # actor and critic MLPs
 sac:
   alpha_init: 1.0
-  # the policy's smallest standard deviation (tensordict's NormalParamExtractor, biased softplus):
-  # TorchRL's sota-implementations/sac set 0.1 (network.scale_lb); the extractor's default 1e-4
-  # lets the tanh-Gaussian collapse to near-deterministic actions
-  scale_lb: 0.1
+  # the policy's smallest standard deviation before the tanh (tensordict's NormalParamExtractor,
+  # biased softplus): its default 1e-4, near the canonical SAC's log-std floor (Haarnoja et al.
+  # 2018 clamp log std at -20, CleanRL at -5); TorchRL's sota-implementations/sac set 0.1
+  scale_lb: 1.0e-4
   num_qvalue_nets: 2
 collector:
   frames_per_batch: 50
