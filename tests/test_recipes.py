@@ -301,6 +301,33 @@ def test_mujoco_warnings_become_python_warnings_not_a_log_file_in_the_cwd(algo, 
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
 
 
+@pytest.mark.parametrize("algo,kind", [("sac", "pendulum"), ("dqn", "cartpole")])
+def test_reward_scale_multiplies_training_rewards_only(algo, kind, tmp_path):
+    """README: ``env.reward_scale=100`` multiplies the training rewards; the evaluation
+    environment reports raw returns. The same seed and actions in both: training rewards are
+    100 times the evaluation's, step for step."""
+    cfg = tiny(algo, tmp_path, f"env={kind}", "env.reward_scale=100")
+    rewards = {}
+    for train_env in (True, False):
+        env = make_env(cfg, train=train_env)
+        env.set_seed(3)
+        torch.manual_seed(3)
+        actions = [env.action_spec.rand() for _ in range(20)]
+        td = env.reset()
+        got = []
+        for action in actions:
+            td["action"] = action
+            td = env.step(td)
+            got.append(td["next", "reward"].clone())
+            td = env.step_mdp(td)
+            if td.get("done", torch.zeros(1, dtype=torch.bool)).any():
+                break
+        env.close()
+        rewards[train_env] = torch.stack(got).float()
+    assert rewards[False].abs().sum() > 0
+    torch.testing.assert_close(rewards[True], 100 * rewards[False])
+
+
 @pytest.mark.parametrize("steps", [80, 500])
 def test_max_episode_steps_sets_the_episode_length_both_ways(steps, tmp_path):
     """``env.max_episode_steps`` longer than Gymnasium's registered limit (Pendulum's 200)
@@ -949,6 +976,33 @@ def test_a_fresh_clone_default_dqn_run_starts_at_frame_0_and_stops_at_total_fram
     assert _steps(run_dir, "eval/return") == [500]
     latest = (run_dir / "checkpoints" / "latest").read_text().strip()
     assert latest == "frames_000000000500"
+
+
+def test_a_recipe_run_as_a_file_and_tag_names_a_new_run(tmp_path):
+    """README: ``python recipes/dqn.py`` works as well as ``-m recipes.dqn`` (from another
+    directory too), and another ``tag=`` starts a new run beside the first
+    (``runs/<algo>/<env>/<loss><tag>/seed<N>``), while the same tag finds the finished run."""
+    tiny_args = ["collector.total_frames=200", "collector.init_random_frames=100",
+                 "env.budget.cpu.log_every=100", "env.budget.cpu.eval_every=200",
+                 "logger.eval_episodes=1", "logger.progress=false", "network.hidden=[16]",
+                 "network.num_bins=11", "optim.batch_size=16"]
+
+    def launch(tag: str) -> str:
+        result = subprocess.run([PYTHON, str(ROOT / "recipes" / "dqn.py"), f"tag={tag}",
+                                 *tiny_args], cwd=tmp_path, env=ENV, capture_output=True,
+                                text=True, timeout=300)
+        assert result.returncode == 0, result.stderr[-3000:]
+        return result.stdout
+
+    launch("_a")
+    second = launch("_b")
+    runs = tmp_path / "runs" / "dqn" / "CartPole-v1"
+    assert sorted(p.name for p in runs.iterdir()) == ["ahl_gauss_a", "ahl_gauss_b"]
+    assert "resumed" not in second and "already complete" not in second
+    for tag in ("_a", "_b"):
+        latest = runs / f"ahl_gauss{tag}" / "seed0" / "checkpoints" / "latest"
+        assert latest.read_text().strip() == "frames_000000000200"
+    assert "run already complete (200 frames)" in launch("_a")
 
 
 def _tiny_sweep(launcher: list[str], sweep_dir: Path) -> None:
