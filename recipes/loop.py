@@ -535,10 +535,15 @@ def check_resumable(saved: dict | None, cfg: DictConfig, checkpoint: Path) -> No
         return
     now = resumable_config(cfg)
     saved = {**{k: v for k, v in SETTINGS_ADDED.items() if k in now}, **saved}
+    # another preset's budget does not reach the run (the active one's does, through the
+    # resolved sizes): a key added to it later must not block a resume
+    other = re.compile(rf"env\.budget\.(?!{re.escape(str(cfg.preset))}\.)[^.]+\.")
     changed = [
         f"{key}={now.get(key, '<unset>')} (the run has {saved.get(key, '<unset>')})"
         for key in sorted(set(saved) | set(now))
-        if saved.get(key, "<unset>") != now.get(key, "<unset>") and not _may_change(key)
+        if saved.get(key, "<unset>") != now.get(key, "<unset>")
+        and not _may_change(key)
+        and not other.match(key)
     ]
     if changed:
         raise ValueError(

@@ -244,6 +244,8 @@ INVALID = [
     ("td3", "td3.policy_noise=-0.2", "td3.policy_noise=-0.2 must be a number >= 0"),
     ("sac", "sac.alpha_init=0", "sac.alpha_init=0 must be a number > 0"),
     ("sac", "sac.scale_lb=0", "sac.scale_lb=0 must be a finite number > 0"),
+    ("sac", "loss=simba_v2 loss.support.symlog=true",
+     "loss.support.symlog=true does not go with loss=simba_v2"),
     ("sac", "sac.scale_lb=inf", "sac.scale_lb=inf must be a finite number > 0"),
 
 ]
@@ -251,7 +253,7 @@ INVALID = [
 
 @pytest.mark.parametrize("algo,override,message", INVALID)
 def test_invalid_combinations_fail_before_any_environment(algo, override, message, tmp_path):
-    cfg = tiny(algo, tmp_path, override)
+    cfg = tiny(algo, tmp_path, *override.split())
     with pytest.raises(ValueError) as error:
         train(cfg, algo, BUILDERS[algo])
     assert message in str(error.value)
@@ -843,10 +845,63 @@ def test_every_support_field_is_in_its_loss_config(loss, tmp_path):
         assert instantiate(cfg.loss.support).symlog
 
 
+def test_the_support_fields_added_to_the_configs_are_the_class_defaults():
+    """The fields added to the loss configs (SETTINGS_ADDED) hold the class defaults the runs
+    before them trained with, in every config that did not set them itself (two_hot's own
+    encoding and symlog): otherwise a new run trains differently and an old checkpoint is
+    compared with the wrong value."""
+    import inspect
+
+    from hydra.utils import get_class
+
+    from recipes.loop import SETTINGS_ADDED
+
+    own = {"two_hot": {"encoding", "symlog"}}
+    for path in sorted((RECIPES / "conf" / "loss").glob("*.yaml")):
+        cfg = composed("dqn" if path.stem == "c51" else "sac", f"loss={path.stem}")
+        if cfg.loss.support is None:
+            continue
+        signature = inspect.signature(get_class(cfg.loss.support._target_).__init__)
+        for key, legacy in SETTINGS_ADDED.items():
+            field = key.removeprefix("loss.support.")
+            if key == field or field not in signature.parameters or field in own.get(
+                    path.stem, ()):
+                continue
+            default = signature.parameters[field].default
+            assert cfg.loss.support[field] == default == legacy, (path.stem, field)
+
+
+def test_another_presets_budget_does_not_block_a_resume(tmp_path):
+    """A key added to one preset's budget later (Atari's env.budget.paper.batch_size) blocked
+    every older cpu-preset run, which never reads it; the active preset's budget is still
+    compared."""
+    from recipes.loop import check_resumable, resumable_config
+
+    cfg = composed("dqn", "env=atari")
+    old = resumable_config(cfg)
+    del old["env.budget.paper.batch_size"]
+    check_resumable(old, cfg, tmp_path)
+    with pytest.raises(ValueError, match=re.escape("env.budget.cpu.eps_decay_frames=1")):
+        check_resumable(old, composed("dqn", "env=atari", "env.budget.cpu.eps_decay_frames=1"),
+                        tmp_path)
+    paper = resumable_config(composed("dqn", "env=atari", "preset=paper"))
+    del paper["env.budget.paper.batch_size"]
+    with pytest.raises(ValueError, match=re.escape("env.budget.paper.batch_size=32")):
+        check_resumable(paper, composed("dqn", "env=atari", "preset=paper"), tmp_path)
+
+
 def test_a_checkpoint_from_before_the_support_fields_were_listed_resumes():
     """Runs saved before the configs listed every support field ran with the class defaults
-    (SETTINGS_ADDED): such a checkpoint resumes with today's config."""
+    (SETTINGS_ADDED): such a checkpoint resumes with today's config, and one with another
+    value of a field is still refused."""
     from recipes.loop import check_resumable, resumable_config
+
+    old = {k: v for k, v in resumable_config(composed("sac", "loss=hl_gauss")).items()
+           if k not in ("loss.support.encoding", "loss.support.symlog")}
+    with pytest.raises(ValueError, match=re.escape("loss.support.encoding=two_hot")):
+        check_resumable({**old, "sac.scale_lb": 1e-4},
+                        composed("sac", "loss=hl_gauss", "loss.support.encoding=two_hot"),
+                        Path("."))
 
     added = {"ahl_gauss": ["centre_momentum", "encoding", "symlog"],
              "dysel": ["initial_lambda", "grad_sigmas", "encoding", "symlog"],
