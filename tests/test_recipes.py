@@ -163,6 +163,49 @@ def _find_ale(env):
     return inner._env.unwrapped.ale
 
 
+def test_the_atari_protocol_is_mnih_et_als(tmp_path):
+    """README's Atari protocol (Mnih et al. 2015), checked on the emulator: one agent step is 4
+    ALE frames; a reset takes up to 30 no-op frames, not always the same number; observations
+    are 4 stacked 84x84 uint8 frames; with the same seed and actions, the training rewards are
+    the evaluation's raw scores clipped to [-1, 1], step for step (SpaceInvaders scores 5 to
+    30 points an alien)."""
+    cfg = tiny("dqn", tmp_path, "env=atari", "env.name=SpaceInvaders")
+    rewards = {}
+    for train_env in (True, False):
+        env = make_env(cfg, train=train_env)
+        try:
+            ale = _find_ale(env)
+            env.set_seed(5)
+            starts = []
+            for _ in range(6):
+                env.reset()
+                starts.append(ale.getEpisodeFrameNumber())
+            assert all(0 <= f <= 30 for f in starts) and len(set(starts)) > 1, starts
+            torch.manual_seed(5)
+            actions = [env.action_spec.rand() for _ in range(400)]
+            env.set_seed(5)
+            td = env.reset()
+            assert td["observation"].shape == (4, 84, 84)
+            assert td["observation"].dtype == torch.uint8
+            got = []
+            for action in actions:
+                td["action"] = action
+                before = ale.getEpisodeFrameNumber()
+                td = env.step(td)
+                assert ale.getEpisodeFrameNumber() - before == 4
+                got.append(td["next", "reward"].item())
+                if td["next", "done"].item() or td["next", "terminated"].item():
+                    break
+                td = env.step_mdp(td)
+            rewards[train_env] = torch.tensor(got)
+        finally:
+            env.close()
+    raw, clipped = rewards[False], rewards[True]
+    n = min(len(raw), len(clipped))
+    assert raw[:n].max() > 1  # the game scored above 1 in the window
+    torch.testing.assert_close(clipped[:n], raw[:n].clamp(-1.0, 1.0))
+
+
 def test_a_run_without_its_buffer_in_the_checkpoint_refills_it_and_resumes(tmp_path):
     """``checkpoint.save_buffer=false``: no buffer in any checkpoint; the resumed run refills
     its buffer from the policy (no update until it holds a batch again) and finishes."""
