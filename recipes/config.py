@@ -101,15 +101,14 @@ def check_schedules(cfg: DictConfig, algo: str) -> None:
     if algo == "td3":  # clamp(clip, -clip) with a negative clip shifts every target action
         for key in ("policy_noise", "noise_clip", "exploration_noise"):
             value = cfg.td3[key]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+            if not _is_number(value) or value < 0:
                 raise ValueError(f"td3.{key}={value} must be a number >= 0")
     if algo == "sac":
         value = cfg.sac.alpha_init
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        if not _is_number(value) or not value > 0:
             raise ValueError(f"sac.alpha_init={value} must be a number > 0")
         value = cfg.sac.scale_lb
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if not number or not 0 < value < math.inf:
+        if not _is_number(value) or not 0 < value < math.inf:
             raise ValueError(
                 f"sac.scale_lb={value} must be a finite number > 0 (the policy's smallest "
                 "standard deviation before the tanh; the default is 1e-4, TorchRL's sota SAC's 0.1)"
@@ -129,7 +128,7 @@ def check_schedules(cfg: DictConfig, algo: str) -> None:
             raise ValueError(f"loss.v_min={low} must be below loss.v_max={high} (C51's atoms)")
     if algo == "dqn":
         eps = cfg.dqn.get("eval_eps", 0.0)
-        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 <= eps < 1.0:
+        if not _is_number(eps) or not 0.0 <= eps < 1.0:
             raise ValueError(f"dqn.eval_eps={eps} must be a number in [0, 1)")
     total, frames = int(cfg.collector.total_frames), int(cfg.collector.frames_per_batch)
     if total % frames:
@@ -191,6 +190,11 @@ def check_collector(cfg: DictConfig) -> None:
             f"replay_buffer.size={size} is smaller than optim.batch_size={batch}: the buffer "
             f"never holds a batch and the run would never update; set replay_buffer.size>={batch}"
         )
+
+
+def _is_number(value: object) -> bool:
+    """An int or a float from the config (a YAML ``true`` is a bool, not the number 1)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _check_integer(key: str, value: object, minimum: int) -> None:

@@ -8,7 +8,6 @@ script.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -507,18 +506,24 @@ def resumable_config(cfg: DictConfig) -> dict[str, object]:
     return flat
 
 
-def _pattern(glob: str) -> re.Pattern:
-    """``RESUMABLE_CHANGES``'s globs: a ``*`` inside stands for one dotted segment (an
-    environment's budget), a final ``*`` for the rest of the key (a whole section)."""
-    head, star, _ = glob.rpartition("*") if glob.endswith("*") else (glob, "", "")
-    return re.compile(re.escape(head).replace(r"\*", "[^.]+") + (".+" if star else "") + "$")
-
-
-_RESUMABLE = [_pattern(glob) for glob in RESUMABLE_CHANGES]
-
-
-def _may_change(key: str) -> bool:
-    return any(pattern.match(key) for pattern in _RESUMABLE)
+def _may_change(key: str, preset: str) -> bool:
+    """Whether ``key`` may differ on a resume: it matches a glob of ``RESUMABLE_CHANGES``
+    segment by segment (``*`` is one dotted segment, a final ``*`` the rest of the key), or it
+    is another preset's budget, which does not reach the run (the active one's does, through
+    the resolved sizes; a key added to another preset later must not block a resume)."""
+    parts = key.split(".")
+    if parts[:2] == ["env", "budget"] and len(parts) > 3 and parts[2] != preset:
+        return True
+    for glob in RESUMABLE_CHANGES:
+        pattern = glob.split(".")
+        if pattern[-1] == "*" and len(parts) >= len(pattern):
+            pattern, head = pattern[:-1], parts[: len(pattern) - 1]
+        else:
+            head = parts
+        same_length = len(head) == len(pattern)
+        if same_length and all(g in ("*", k) for g, k in zip(pattern, head, strict=True)):
+            return True
+    return False
 
 
 def check_resumable(saved: dict | None, cfg: DictConfig, checkpoint: Path) -> None:
@@ -535,15 +540,11 @@ def check_resumable(saved: dict | None, cfg: DictConfig, checkpoint: Path) -> No
         return
     now = resumable_config(cfg)
     saved = {**{k: v for k, v in SETTINGS_ADDED.items() if k in now}, **saved}
-    # another preset's budget does not reach the run (the active one's does, through the
-    # resolved sizes): a key added to it later must not block a resume
-    other = re.compile(rf"env\.budget\.(?!{re.escape(str(cfg.preset))}\.)[^.]+\.")
     changed = [
         f"{key}={now.get(key, '<unset>')} (the run has {saved.get(key, '<unset>')})"
         for key in sorted(set(saved) | set(now))
         if saved.get(key, "<unset>") != now.get(key, "<unset>")
-        and not _may_change(key)
-        and not other.match(key)
+        and not _may_change(key, str(cfg.preset))
     ]
     if changed:
         raise ValueError(
