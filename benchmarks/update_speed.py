@@ -21,6 +21,11 @@ started at [-10, 10]) and ``dysel`` (DySELSupport started at [-10, 10]; its upda
 critic's logits). ``mse_bins`` is not a method but a floor: TorchRL's MSE loss on a critic with
 as many outputs as bins, regressed on their mean (the categorical last layer's cost, without
 any encoding, decoding or support).
+
+The categorical losses compute their diagnostics at every update by default (the loss's
+``log_diagnostics``); ``--diagnostics off`` times them without (``<method>-nodiag``), as the
+recipes run every update but the one each log point logs, and ``--diagnostics both`` times
+both side by side.
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ from torchrl_ahl import (
 
 OBS, ACT = 17, 6
 SCALAR = ("mse", "mse_bins")  # TorchRL's own MSE loss
+NO_DIAGNOSTICS = "-nodiag"  # a categorical method built with log_diagnostics=False
 
 
 def _continuous_batch(batch: int) -> TensorDict:
@@ -117,8 +123,9 @@ def _critic(method: str, bins: int, support):
     return CategoricalQValueCritic(net, support)
 
 
-def sac_parts(method: str, bins: int) -> tuple:
-    """SAC's loss, optimizer, target updater and batch maker for ``method``."""
+def sac_parts(method: str, bins: int, diagnostics: bool = True) -> tuple:
+    """SAC's loss, optimizer, target updater and batch maker for ``method`` (a categorical
+    loss computing its diagnostics or not)."""
     spec = Bounded(-1.0, 1.0, (ACT,))
     body = MLP(
         in_features=OBS, out_features=2 * ACT, num_cells=[256, 256], activation_class=torch.nn.ReLU
@@ -138,15 +145,18 @@ def sac_parts(method: str, bins: int) -> tuple:
     if method in SCALAR:
         loss = SACLoss(actor, critic, action_spec=spec, loss_function="l2")
     else:
-        loss = AHLGaussianSACLoss(actor, critic, support=support, action_spec=spec)
+        loss = AHLGaussianSACLoss(
+            actor, critic, support=support, action_spec=spec, log_diagnostics=diagnostics
+        )
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
     optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
     return loss, optim, updater, lambda: _continuous_batch(256)
 
 
-def td3_parts(method: str, bins: int) -> tuple:
-    """TD3's loss, optimizer, target updater and batch maker for ``method``."""
+def td3_parts(method: str, bins: int, diagnostics: bool = True) -> tuple:
+    """TD3's loss, optimizer, target updater and batch maker for ``method`` (a categorical
+    loss computing its diagnostics or not)."""
     spec = Bounded(-1.0, 1.0, (ACT,))
     actor = Actor(
         torch.nn.Sequential(
@@ -165,7 +175,9 @@ def td3_parts(method: str, bins: int) -> tuple:
     if method in SCALAR:
         loss = TD3Loss(actor, critic, action_spec=spec, loss_function="l2")
     else:
-        loss = AHLGaussianTD3Loss(actor, critic, support=support, action_spec=spec)
+        loss = AHLGaussianTD3Loss(
+            actor, critic, support=support, action_spec=spec, log_diagnostics=diagnostics
+        )
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
     optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
@@ -191,8 +203,9 @@ def nature_cnn(out_features: int) -> torch.nn.Module:
     )
 
 
-def dqn_parts(method: str, bins: int) -> tuple:
-    """DQN's loss, optimizer, target updater and batch maker for ``method``."""
+def dqn_parts(method: str, bins: int, diagnostics: bool = True) -> tuple:
+    """DQN's loss, optimizer, target updater and batch maker for ``method`` (a categorical
+    loss computing its diagnostics or not)."""
     actions = 6
     spec = OneHot(actions)
     if method in SCALAR:
@@ -210,7 +223,9 @@ def dqn_parts(method: str, bins: int) -> tuple:
         actor = CategoricalQValueActor(
             nature_cnn(actions * bins), support, spec, in_keys=["pixels"]
         )
-        loss = AHLGaussianDQNLoss(actor, support=support, action_space=spec)
+        loss = AHLGaussianDQNLoss(
+            actor, support=support, action_space=spec, log_diagnostics=diagnostics
+        )
     loss.make_value_estimator(gamma=0.99)
     updater = HardUpdate(loss, value_network_update_interval=1000)
     optim = torch.optim.Adam(loss.parameters(), lr=1e-4)
@@ -246,12 +261,17 @@ def make_update(
     name: str, method: str, bins: int, compile: bool = False
 ) -> tuple[Callable, Callable]:
     """The full update of ``name`` with ``method`` (loss, backward, optimizer step, target
-    update) and its batch maker. With ``compile``, the loss, backward and optimizer step are
-    ``torch.compile``-d after one eager call (TorchRL's ``compile_with_warmup``, as the
+    update) and its batch maker; ``method`` ending in ``-nodiag`` is the categorical loss
+    built with ``log_diagnostics=False``. With ``compile``, the loss, backward and optimizer
+    step are ``torch.compile``-d after one eager call (TorchRL's ``compile_with_warmup``, as the
     recipes' ``compile.enabled``) and the target update stays eager, as in the recipes:
     ``HardUpdate`` counts in a Python integer, which a compiled step would recompile for at
     every call (DQN's ran out of recompilations in its first round and then ran eagerly)."""
-    loss, optim, updater, batch_fn = ALGOS[name](method, bins)
+    if method.endswith(NO_DIAGNOSTICS):
+        parts = ALGOS[name](method.removesuffix(NO_DIAGNOSTICS), bins, False)
+    else:
+        parts = ALGOS[name](method, bins)
+    loss, optim, updater, batch_fn = parts
 
     def learn(batch):
         loss_terms(loss(batch)).backward()
@@ -269,6 +289,22 @@ def make_update(
 
 
 METHODS = ("mse", "mse_bins", "hl_gauss", "ahl_gauss", "ahl_pm1", "two_sided", "dysel")
+DIAGNOSTICS = ("on", "off", "both")
+
+
+def labels(methods: tuple[str, ...], diagnostics: str = "on") -> tuple[str, ...]:
+    """The timed variants of ``methods``: each categorical method with its diagnostics
+    (``"on"``), without them (``"off"``: ``<method>-nodiag``) or both, side by side; the MSE
+    losses as they are."""
+    out = []
+    for m in methods:
+        if m in SCALAR or diagnostics == "on":
+            out.append(m)
+        elif diagnostics == "off":
+            out.append(m + NO_DIAGNOSTICS)
+        else:
+            out += [m, m + NO_DIAGNOSTICS]
+    return tuple(out)
 
 
 def _quartiles(values: list[float]) -> tuple[float, float, float]:
@@ -325,11 +361,15 @@ def _time_rounds(runners, methods, repeats: int, steps: int, now) -> dict[str, l
 
 def report(name: str, bins: int, times: dict[str, list[float]]) -> list[str]:
     """One line per method: its median time, and the median [IQR] of its per-round ratios to
-    ``mse`` and to ``hl_gauss`` (where those were timed)."""
+    ``mse`` and to ``hl_gauss`` (``hl_gauss-nodiag`` for a method without diagnostics, where
+    it was timed; the ratios where those were timed)."""
     lines = []
     for m, t in times.items():
-        line = f"{name:5} {bins:>4} {m:10} {statistics.median(t):9.2f}"
-        for base in ("mse", "hl_gauss"):
+        line = f"{name:5} {bins:>4} {m:16} {statistics.median(t):9.2f}"
+        fixed = "hl_gauss"
+        if m.endswith(NO_DIAGNOSTICS) and fixed + NO_DIAGNOSTICS in times:
+            fixed += NO_DIAGNOSTICS  # the cost of adapting, both without diagnostics
+        for base in ("mse", fixed):
             if base in times:
                 ratios = [a / b for a, b in zip(t, times[base], strict=True)]
                 median, q1, q3 = _quartiles(ratios)
@@ -350,6 +390,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=at_least(1), default=40, help="interleaved rounds")
     parser.add_argument("--steps", type=at_least(1), default=5, help="updates per method per round")
     parser.add_argument("--threads", type=at_least(1), default=None)
+    parser.add_argument(
+        "--diagnostics",
+        choices=DIAGNOSTICS,
+        default="on",
+        help="the categorical losses with their diagnostics (on, the loss's default), without "
+        "them (off: <method>-nodiag, as the recipes' updates between log points) or both",
+    )
     parser.add_argument(
         "--clock",
         choices=list(CLOCKS),
@@ -372,7 +419,7 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(args.threads)
     random.seed(0)
     torch.set_flush_denormal(True)
-    methods = tuple(m for m in METHODS if m in args.methods)
+    methods = labels(tuple(m for m in METHODS if m in args.methods), args.diagnostics)
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
         f"{args.repeats} interleaved rounds x {args.steps} updates"
@@ -380,7 +427,7 @@ def main(argv: list[str] | None = None) -> None:
         "(median of rounds), per-round ratios as median [first quartile, third quartile]"
     )
     print(
-        f"{'algo':5} {'bins':>4} {'method':10} {'ms':>9}   {'/mse [IQR]':21}"
+        f"{'algo':5} {'bins':>4} {'method':16} {'ms':>9}   {'/mse [IQR]':21}"
         f"   {'/hl_gauss [IQR]':21}"
     )
     for name in args.algos:

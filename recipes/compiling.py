@@ -90,6 +90,12 @@ def accelerate(step: Step, cfg: DictConfig) -> Step:
     return accelerated
 
 
+def traced(cfg: DictConfig) -> bool:
+    """Whether :func:`accelerate` compiles or captures the step: then a Python value the step
+    reads (the loss's ``log_diagnostics``) must not change between calls."""
+    return bool(cfg.compile.enabled or cfg.compile.get("cudagraphs", False))
+
+
 def capturable(cfg: DictConfig) -> bool:
     """Whether optimizers must keep their step counters on the device (``capturable=True``), which
     a CUDA-graph capture of ``optimizer.step()`` requires."""

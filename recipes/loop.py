@@ -29,6 +29,7 @@ from torchrl.objectives import HardUpdate
 from tqdm import tqdm
 
 from recipes.checkpointing import Checkpointer, GracefulExit, rng_state, set_rng_state
+from recipes.compiling import traced
 from recipes.config import budget, check_config, resolve_device, seed_everything
 from recipes.environments import make_env
 from recipes.evaluation import Throughput, episode_returns, evaluate
@@ -43,6 +44,7 @@ from recipes.logs import (
     write_run_info,
 )
 from recipes.replay import make_replay_buffer
+from torchrl_ahl.objectives import DiagnosticsSwitch
 from torchrl_ahl.rewards import SimbaV2RewardScaling
 
 
@@ -142,13 +144,20 @@ def learn(
     updates: int,
     device: torch.device,
     reward_scaling: SimbaV2RewardScaling | None = None,
+    diagnostics: bool | None = None,
 ) -> tuple[TensorDictBase | None, int]:
     """``n`` updates on samples of ``buffer`` moved to ``device`` (their rewards divided by
     ``reward_scaling``'s current scale, when given), priorities written back when the buffer is
-    prioritized; the last loss output and the new update count."""
+    prioritized; the last loss output and the new update count.
+
+    ``diagnostics``: ``None`` leaves the loss's ``log_diagnostics`` as it is; ``True`` turns
+    them on for the last update only (the one whose output is logged), ``False`` off for all.
+    """
     loss_td = None
     prioritized = isinstance(buffer, TensorDictPrioritizedReplayBuffer)
-    for _ in range(n):
+    for i in range(n):
+        if diagnostics is not None:
+            agent.loss.log_diagnostics = diagnostics and i == n - 1
         sample = buffer.sample().to(device, non_blocking=True)
         if reward_scaling is not None:
             sample = reward_scaling(sample)
@@ -372,6 +381,11 @@ def _loop(
 
     exit_flag.checkpoint = checkpoint_from_watchdog
     schedule = UpdateSchedule(cfg.optim.updates_per_batch, cfg.collector.frames_per_batch)
+    # the loss output logged at a log point is that of the batch's last update (every batch of
+    # a run that learns gets at least one: check_collector), so only that update computes the
+    # diagnostics; a compiled or captured step keeps them on (it would retrace, or replay what
+    # it captured)
+    switch = isinstance(agent.loss, DiagnosticsSwitch) and not traced(cfg)
     loss_td = None
     for batch in _batches(collector, exit_flag):
         if reward_scaling is not None:
@@ -381,16 +395,23 @@ def _loop(
         buffer.extend(batch)
         recent_returns += episode_returns(batch)
         learned = frames >= init_random_frames and len(buffer) >= cfg.optim.batch_size
+        done = frames >= total
+        log_now = _due(frames, last_log, b.log_every) or done
         if learned:
             out, updates = learn(
-                agent, buffer, schedule(batch.numel()), updates, device, reward_scaling
+                agent,
+                buffer,
+                schedule(batch.numel()),
+                updates,
+                device,
+                reward_scaling,
+                diagnostics=log_now if switch else None,
             )
             loss_td = out if out is not None else loss_td
         agent.after_batch(frames)
         bar.update(batch.numel())
 
-        done = frames >= total
-        if _due(frames, last_log, b.log_every) or done:
+        if log_now:
             metrics = throughput(frames, updates)
             if recent_returns:
                 metrics["train/return"] = float(np.mean(recent_returns))

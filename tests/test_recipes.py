@@ -1815,3 +1815,42 @@ def test_an_old_checkpoint_that_cannot_be_deleted_is_reported(monkeypatch, tmp_p
     with pytest.warns(RuntimeWarning, match="could not delete old checkpoint file"):
         checkpointer.save(2, {"frames": 2})
     assert checkpointer.latest().name == "frames_000000000002"
+
+
+@pytest.mark.parametrize("algo,compiled", [("sac", False), ("dqn", False), ("td3", True)])
+def test_only_the_logged_update_computes_the_diagnostics(algo, compiled, tmp_path, monkeypatch):
+    """The update whose output a log point logs (the batch's last) computes the diagnostics,
+    the others skip them (the loss's ``log_diagnostics``, which changes nothing else: see
+    tests/test_diagnostics_switch.py), so every logged row has every diagnostic; a compiled
+    step keeps them on for every update (toggling would retrace it)."""
+    calls = []
+
+    def build(cfg, env, device):
+        agent = BUILDERS[algo](cfg, env, device)
+        update = agent.update
+
+        def spy(sample, index):
+            out = update(sample, index)
+            calls.append((agent.loss.log_diagnostics, "projection_error" in out.keys()))
+            return out
+
+        agent.update = spy
+        return agent
+
+    if compiled:  # traced as compile.enabled=true, without paying for inductor here
+        import recipes.compiling
+
+        monkeypatch.setattr(recipes.compiling, "compile_with_warmup", lambda step, **kw: step)
+    cfg = tiny(algo, tmp_path, *(["compile.enabled=true"] if compiled else []))
+    train(cfg, algo, build)
+    assert calls and all(switch == computed for switch, computed in calls)
+    steps, v_max = report.read_scalar(tmp_path, "train/v_max")
+    for key in ("projection_error", "truncated_mass", "out_of_range_fraction", "target_min"):
+        assert np.array_equal(report.read_scalar(tmp_path, f"train/{key}")[0], steps), key
+    _, losses = report.read_scalar(tmp_path, "train/loss" if algo == "dqn" else "train/loss_qvalue")
+    assert len(losses) == len(steps) and np.isfinite(v_max).all()
+    with_diagnostics = sum(computed for _, computed in calls)
+    if compiled:
+        assert with_diagnostics == len(calls)
+    else:  # one update per logged row (learning starts before the first log point)
+        assert with_diagnostics == len(steps) < len(calls) / 3

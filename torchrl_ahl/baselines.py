@@ -26,8 +26,9 @@ from torchrl.objectives.utils import distance_loss
 
 from torchrl_ahl import functional as F
 from torchrl_ahl.objectives import (
-    DIAGNOSTIC_KEYS,
+    SAC_LOSS_KEYS,
     TARGET_KEYS,
+    DiagnosticsSwitch,
     DQNTargetMixin,
     check_batch,
     check_loss_options,
@@ -47,10 +48,12 @@ def _target_range(
     return summarise_diagnostics({}, {}, target, F._finite(target), loss.reduction, valid=valid)
 
 
-class MSEDQNLoss(DQNTargetMixin, DQNLoss):
+class MSEDQNLoss(DiagnosticsSwitch, DQNTargetMixin, DQNLoss):
     """TorchRL's :class:`~torchrl.objectives.DQNLoss` (the MSE baseline, ``loss_function="l2"``
     by default), returning also ``target_min`` and ``target_max``: the range of the batch's
-    Bellman targets, which the categorical losses report too. Same arguments as ``DQNLoss``.
+    Bellman targets, which the categorical losses report too. Same arguments as ``DQNLoss``,
+    plus ``log_diagnostics`` (default ``True``: return the range; see
+    :class:`~torchrl_ahl.objectives.DiagnosticsSwitch`).
 
     ``forward`` is ``DQNLoss.forward`` (torchrl 0.15.0) with the target kept for the range;
     ``tests/test_parity_torchrl.py`` checks its loss and priorities equal ``DQNLoss``'s. One
@@ -76,7 +79,8 @@ class MSEDQNLoss(DQNTargetMixin, DQNLoss):
         (1.0, 1.0)
     """
 
-    out_keys = ["loss", *TARGET_KEYS]
+    _loss_keys = ("loss",)
+    _diagnostic_keys = TARGET_KEYS
 
     def __init__(self, value_network: nn.Module, *, loss_function: str = "l2", **kwargs) -> None:
         check_loss_options(type(self).__name__, kwargs)
@@ -93,19 +97,24 @@ class MSEDQNLoss(DQNTargetMixin, DQNLoss):
         loss = self._reduce_loss(
             loss, tensordict=tensordict, weights=self._maybe_get_priority_weight(tensordict)
         )
-        td_out = TensorDict(loss=loss, **_target_range(self, tensordict, target_value))
+        td_out = TensorDict(loss=loss)
+        if self.log_diagnostics:
+            td_out.update(_target_range(self, tensordict, target_value))
         self._clear_weakrefs(
             tensordict, td_out, "value_network_params", "target_value_network_params"
         )
         return td_out
 
 
-class MSESACLoss(SACLoss):
+class MSESACLoss(DiagnosticsSwitch, SACLoss):
     """TorchRL's :class:`~torchrl.objectives.SACLoss` (SAC v2, ``loss_function="l2"`` by
     default), returning also ``target_min`` and ``target_max`` of the soft Bellman targets that
     ``SACLoss._compute_target_v2`` computes. Same arguments as ``SACLoss``, except
     ``value_network`` (SAC v1, whose target is the value network's: this package's losses are
-    SAC v2)."""
+    SAC v2), plus ``log_diagnostics`` (see :class:`~torchrl_ahl.objectives.DiagnosticsSwitch`)."""
+
+    _loss_keys = SAC_LOSS_KEYS
+    _diagnostic_keys = TARGET_KEYS
 
     def __init__(self, actor_network: nn.Module, qvalue_network: nn.Module, **kwargs) -> None:
         check_loss_options(type(self).__name__, kwargs)
@@ -117,17 +126,6 @@ class MSESACLoss(SACLoss):
         kwargs.setdefault("loss_function", "l2")
         super().__init__(actor_network, qvalue_network, **kwargs)
         self.__dict__["_pending_target"] = None
-
-    @property
-    def out_keys(self):
-        if self._out_keys is None:
-            keys = ["loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"]
-            self._out_keys = [*keys, *TARGET_KEYS]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values):
-        self._out_keys = values
 
     def _compute_target_v2(self, tensordict: TensorDictBase) -> Tensor:
         target = super()._compute_target_v2(tensordict)
@@ -142,16 +140,19 @@ class MSESACLoss(SACLoss):
         td_out = super().forward(tensordict)
         target = self.__dict__["_pending_target"]
         self.__dict__["_pending_target"] = None
-        td_out.update(_target_range(self, tensordict, target))
+        if self.log_diagnostics:
+            td_out.update(_target_range(self, tensordict, target))
         return td_out
 
 
-class MSETD3Loss(TD3Loss):
+class MSETD3Loss(DiagnosticsSwitch, TD3Loss):
     """TorchRL's :class:`~torchrl.objectives.TD3Loss` (``loss_function="l2"`` by default),
     returning also ``target_min`` and ``target_max`` of its ``target_value``. Same arguments as
-    ``TD3Loss``."""
+    ``TD3Loss``, plus ``log_diagnostics`` (see
+    :class:`~torchrl_ahl.objectives.DiagnosticsSwitch`)."""
 
-    out_keys = [*TD3Loss.out_keys, *TARGET_KEYS]
+    _loss_keys = tuple(TD3Loss.out_keys)
+    _diagnostic_keys = TARGET_KEYS
 
     def __init__(self, actor_network: nn.Module, qvalue_network: nn.Module, **kwargs) -> None:
         check_loss_options(type(self).__name__, kwargs)
@@ -163,11 +164,12 @@ class MSETD3Loss(TD3Loss):
         """``TD3Loss.forward`` plus the target range."""
         check_batch(self, tensordict)
         td_out = super().forward(tensordict)
-        td_out.update(_target_range(self, tensordict, td_out["target_value"]))
+        if self.log_diagnostics:
+            td_out.update(_target_range(self, tensordict, td_out["target_value"]))
         return td_out
 
 
-class C51DQNLoss(DistributionalDQNLoss):
+class C51DQNLoss(DiagnosticsSwitch, DistributionalDQNLoss):
     """TorchRL's :class:`~torchrl.objectives.DistributionalDQNLoss` (C51, Bellemare et al.
     2017), returning also the support diagnostics of the categorical losses.
 
@@ -185,7 +187,9 @@ class C51DQNLoss(DistributionalDQNLoss):
     - ``nonfinite_target_fraction``: targets ``y`` that are not finite.
 
     That costs two more forward passes of the network on the next observations, without
-    gradients. Same arguments as ``DistributionalDQNLoss``.
+    gradients (none with ``log_diagnostics=False``). Same arguments as
+    ``DistributionalDQNLoss``, plus ``log_diagnostics`` (default ``True``; see
+    :class:`~torchrl_ahl.objectives.DiagnosticsSwitch`).
 
     Examples:
         >>> import torch
@@ -211,12 +215,12 @@ class C51DQNLoss(DistributionalDQNLoss):
         (10.0, 1.0)
     """
 
-    out_keys = ["loss", *DIAGNOSTIC_KEYS, *TARGET_KEYS]
+    _loss_keys = ("loss",)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """``DistributionalDQNLoss.forward`` plus the diagnostics."""
         check_batch(self, tensordict)
-        diagnostics = self._diagnostics(tensordict)
+        diagnostics = self._diagnostics(tensordict) if self.log_diagnostics else {}
         td_out = super().forward(tensordict)
         td_out.update(diagnostics)
         return td_out

@@ -40,7 +40,8 @@ Every forward also returns detached diagnostics (:data:`DIAGNOSTIC_KEYS`, :data:
 ``v_min``, ``v_max``, the mean absolute ``projection_error`` and mean ``truncated_mass`` of the
 finite targets, the ``out_of_range_fraction`` of targets outside the support, the
 ``nonfinite_target_fraction``, and the range of the finite targets (per sample with
-``reduction="none"``).
+``reduction="none"``). ``log_diagnostics=False`` (:class:`DiagnosticsSwitch`) leaves them out
+and skips their work; nothing else changes.
 
 The baselines (TorchRL's MSE losses and C51 with the same diagnostics) are in
 :mod:`torchrl_ahl.baselines`.
@@ -68,6 +69,7 @@ from torchrl_ahl.supports import Support
 
 __all__ = [
     "DIAGNOSTIC_KEYS",
+    "DiagnosticsSwitch",
     "TARGET_KEYS",
     "AHLGaussianDQNLoss",
     "AHLGaussianSACLoss",
@@ -86,6 +88,8 @@ DIAGNOSTIC_KEYS = (
 TARGET_KEYS = ("target_min", "target_max")
 """The range of the batch's finite Bellman targets, returned by every loss of this package (MSE
 too)."""
+SAC_LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
+"""``SACLoss``'s outputs (SAC v2), before the diagnostics."""
 
 
 def check_batch(loss: nn.Module, tensordict: TensorDictBase) -> None:
@@ -194,7 +198,57 @@ def summarise_diagnostics(
     return out
 
 
-class _CategoricalCriticMixin:
+class DiagnosticsSwitch:
+    """``log_diagnostics``: whether a forward computes and returns the diagnostics, as TorchRL's
+    PPO losses have ``log_explained_variance``. Mixed into every loss of this package.
+
+    On (the default), a forward returns :data:`DIAGNOSTIC_KEYS` and :data:`TARGET_KEYS` (the MSE
+    baselines: the latter only) beside the loss terms. Off, it computes and returns the loss
+    terms only: the same losses, gradients, priorities and support update, bitwise (the
+    diagnostics are detached and move nothing), without their cost (SAC at 51 bins: about 3%
+    of an update on a CPU; C51: two more forward passes of the network). A training loop that
+    logs every few thousand updates turns them on for the update it logs only, as the recipes
+    do. ``out_keys`` follows the switch unless set explicitly.
+    """
+
+    #: the loss terms (and TorchRL's own outputs) a forward always returns
+    _loss_keys: tuple[str, ...] = ()
+    #: what it adds with ``log_diagnostics``
+    _diagnostic_keys: tuple[str, ...] = (*DIAGNOSTIC_KEYS, *TARGET_KEYS)
+
+    def __init__(self, *args, log_diagnostics: bool = True, **kwargs) -> None:
+        # set (and checked) first: TorchRL's __init__ may read out_keys
+        self.log_diagnostics = log_diagnostics
+        super().__init__(*args, **kwargs)
+
+    @property
+    def log_diagnostics(self) -> bool:
+        """Whether a forward computes and returns the diagnostics (default ``True``)."""
+        return self.__dict__.get("_log_diagnostics", True)
+
+    @log_diagnostics.setter
+    def log_diagnostics(self, value: bool) -> None:
+        if not isinstance(value, bool):
+            raise TypeError(
+                f"{type(self).__name__}.log_diagnostics must be True or False, got {value!r}"
+            )
+        self.__dict__["_log_diagnostics"] = value
+
+    @property
+    def out_keys(self) -> list:
+        """The loss terms, then the diagnostics when :attr:`log_diagnostics` is on (or the keys
+        set explicitly, e.g. by ``select_out_keys``)."""
+        keys = self.__dict__.get("_out_keys")
+        if keys is not None:
+            return keys
+        return [*self._loss_keys, *(self._diagnostic_keys if self.log_diagnostics else ())]
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        self.__dict__["_out_keys"] = values
+
+
+class _CategoricalCriticMixin(DiagnosticsSwitch):
     """What the three losses share: the support, the masked cross-entropy, diagnostics, export."""
 
     support: Support
@@ -324,7 +378,8 @@ class _CategoricalCriticMixin:
     def _cross_entropy(
         self, logits: Tensor, target: Tensor, valid: Tensor | None = None
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        """Per-sample ``-sum_i p_i(target) log softmax(logits)_i`` and the diagnostics.
+        """Per-sample ``-sum_i p_i(target) log softmax(logits)_i`` and the diagnostics (none
+        unless :attr:`log_diagnostics`).
 
         ``logits`` is ``(..., batch, num_bins)`` (a leading ensemble dimension broadcasts),
         ``target`` is ``(batch,)``. A non-finite target is encoded as 0 and its cross-entropy
@@ -338,6 +393,8 @@ class _CategoricalCriticMixin:
         probs = self.support.encode(safe_target)
         loss = -(probs * torch.log_softmax(logits, dim=-1)).sum(-1)
         loss = torch.where(finite, loss, torch.zeros_like(loss))
+        if not self.log_diagnostics:
+            return loss, {}
         diag = self.support.diagnostics(safe_target, probs)
         per_target = {
             "projection_error": diag["projection_error"],
@@ -490,6 +547,8 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
     Args:
         value_network: a :class:`~torchrl_ahl.CategoricalQValueActor` or equivalent.
         support: the critic's support; found in the value network when omitted.
+        log_diagnostics: return the diagnostics (default ``True``; see
+            :class:`DiagnosticsSwitch`).
 
     Examples:
         >>> import torch
@@ -526,7 +585,7 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    out_keys = ["loss", *DIAGNOSTIC_KEYS, *TARGET_KEYS]
+    _loss_keys = ("loss",)
     _logits_field = "action_value_logits"
     #: the action spaces whose chosen action has one value, hence one histogram
     ACTION_SPACES = ("one_hot", "categorical")
@@ -541,6 +600,7 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
         action_space=None,
         reduction: str | None = None,
         use_prioritized_weights: str | bool = "auto",
+        log_diagnostics: bool = True,
     ) -> None:
         check_loss_options(type(self).__name__, {"reduction": reduction})
         super().__init__(
@@ -550,6 +610,7 @@ class AHLGaussianDQNLoss(_CategoricalCriticMixin, DQNTargetMixin, DQNLoss):
             action_space=action_space,
             reduction=reduction,
             use_prioritized_weights=use_prioritized_weights,
+            log_diagnostics=log_diagnostics,
         )
         if self.action_space not in self.ACTION_SPACES:
             # a multi-discrete action's value is a sum of per-sub-action values, not one
@@ -615,6 +676,8 @@ class AHLGaussianSACLoss(_CategoricalCriticMixin, SACLoss):
         qvalue_network: a :class:`~torchrl_ahl.CategoricalQValueCritic` or equivalent (one
             module; ``num_qvalue_nets`` copies of its parameters are made).
         support: the critic's support; found in the critic when omitted.
+        log_diagnostics: return the diagnostics (default ``True``; see
+            :class:`DiagnosticsSwitch`).
 
     Examples:
         >>> import torch
@@ -657,6 +720,7 @@ class AHLGaussianSACLoss(_CategoricalCriticMixin, SACLoss):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    _loss_keys = SAC_LOSS_KEYS
 
     def __init__(
         self,
@@ -681,17 +745,6 @@ class AHLGaussianSACLoss(_CategoricalCriticMixin, SACLoss):
     def _make_vmap(self) -> None:
         super()._make_vmap()
         self._vmap_qnetworkN0 = self._decoded_after_vmap(self._vmap_qnetworkN0, (None, 0))
-
-    @property
-    def out_keys(self):
-        if self._out_keys is None:
-            keys = ["loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"]
-            self._out_keys = [*keys, *DIAGNOSTIC_KEYS, *TARGET_KEYS]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values):
-        self._out_keys = values
 
     def qvalue_v2_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
         """Cross-entropy of each critic's logits against the encoded soft Bellman target."""
@@ -739,6 +792,8 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
         actor_network: the deterministic policy.
         qvalue_network: a :class:`~torchrl_ahl.CategoricalQValueCritic` or equivalent.
         support: the critic's support; found in the critic when omitted.
+        log_diagnostics: return the diagnostics (default ``True``; see
+            :class:`DiagnosticsSwitch`).
 
     Examples:
         >>> import torch
@@ -778,7 +833,7 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    out_keys = [*TD3Loss.out_keys, *DIAGNOSTIC_KEYS, *TARGET_KEYS]
+    _loss_keys = tuple(TD3Loss.out_keys)
 
     def __init__(
         self,
