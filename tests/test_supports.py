@@ -18,6 +18,7 @@ from torchrl_ahl import (
     TwoSidedAdaptiveSupport,
 )
 from torchrl_ahl import functional as F
+from torchrl_ahl.supports import quiet_reach
 
 STRATEGIES = {
     "fixed": lambda: FixedSupport(-10.0, 10.0, 51),
@@ -133,6 +134,71 @@ def test_cpu_shortcuts_match_the_dense_computation(encoding, monkeypatch):
     assert sparse_grads == pytest.approx(dense_grads, rel=1e-12, abs=1e-300)
     assert sparse_uppers == pytest.approx(dense_uppers, rel=1e-12)
     assert sparse_grads[-1] == 0.0 and min(sparse_grads) < 0.0 and sparse_uppers[-1] > 1.0
+
+
+QUIET_CASES = [(11, 0.75), (21, 1.0), (51, 0.75), (51, 2.0), (101, 0.75), (201, 3.0)]
+
+
+@pytest.mark.parametrize("lr", [0.01, 1.0])
+@pytest.mark.parametrize("num_bins,sigma_ratio", QUIET_CASES)
+def test_quiet_reach_bounds_the_exact_gradient_of_every_target_inside_it(
+    num_bins, sigma_ratio, lr
+):
+    """quiet_reach's bound (Poisson summation and Gaussian tails) against the exact term each
+    target adds to the closed-form gradient (float64; checked against autograd above), on a
+    dense grid of targets inside the reach: none moves log xi by more than the bound, an eighth
+    of float32's resolution over lr. Targets near an edge move it by far more."""
+    step_bound = torch.finfo(torch.float32).eps / 8 / lr
+    reach = quiet_reach(num_bins, sigma_ratio, step_bound)
+    assert 0.3 < reach < 1.0  # a bound that allows something, inside the interval
+    support = AdaptiveSupport(-1.0, 1.0, num_bins, sigma_ratio).double()
+    inside = torch.linspace(-reach, reach, 1001, dtype=torch.float64)
+    alone = torch.stack([support.support_loss_grad(y.reshape(1)) for y in inside])
+    assert alone.abs().max().item() <= step_bound
+    near_edge = support.support_loss_grad(torch.tensor([1.0 - 0.5 / num_bins], dtype=torch.float64))
+    assert abs(near_edge.item()) > 1e3 * step_bound
+
+
+def test_the_quiet_reach_needs_a_wide_enough_gaussian_and_never_applies_to_float64():
+    # sigma_ratio 0.5: the histogram's own discretisation error moves the interval by more
+    # than float32 resolves, wherever the targets are; float64 resolves every step
+    assert quiet_reach(51, 0.5, torch.finfo(torch.float32).eps / 8 / 0.01) == -math.inf
+    assert AdaptiveSupport(-1.0, 1.0, 51)._quiet_reach(torch.float64) == -math.inf
+    for kwargs in ({"targets": "outside"}, {"encoding": "two_hot"}):  # exactly 0 inside
+        assert AdaptiveSupport(-1.0, 1.0, 51, **kwargs)._quiet_reach(torch.float64) == 1 - 1 / 51
+
+
+def test_a_batch_inside_the_quiet_reach_leaves_the_interval_exactly_where_it_was(monkeypatch):
+    """On the eager CPU path a batch whose targets all lie within the quiet reach skips the
+    step: the exact step (float64) is below the bound, and the interval stays bitwise where it
+    was, where the dense update (GPUs, torch.compile), which computes the same negligible step,
+    drifts by rounding as it re-centres an interval whose ends are not symmetric. A target
+    beyond the reach takes the full step."""
+    support = AdaptiveSupport(0.1, 0.7, 51)
+    dense = AdaptiveSupport(0.1, 0.7, 51)
+    reach = support._quiet_reach(torch.float32)
+    assert 0.8 < reach < 1.0
+    centre, half = 0.4, 0.3
+    gen = torch.Generator().manual_seed(0)
+    lower, upper = support.lower.clone(), support.upper.clone()
+    for _ in range(300):
+        y = centre + half * reach * 0.999 * (2 * torch.rand(256, generator=gen) - 1)
+        exact = AdaptiveSupport(0.1, 0.7, 51).double().support_loss_grad(y.double())
+        assert abs(support.lr * exact.item()) <= torch.finfo(torch.float32).eps / 8
+        support.update(y)
+        with monkeypatch.context() as m:
+            m.setattr(torch.compiler, "is_compiling", lambda: True)
+            dense.update(y)
+    assert torch.equal(support.lower, lower) and torch.equal(support.upper, upper)
+    assert support.num_updates.item() == dense.num_updates.item() == 300
+    assert not (torch.equal(dense.lower, lower) and torch.equal(dense.upper, upper))
+    torch.testing.assert_close(dense.lower, lower, rtol=1e-5, atol=0)  # a few ulps
+    support.update(torch.empty(0))  # an empty batch: counted, nothing moves
+    support.update(torch.tensor(centre))  # one 0-dim target
+    assert torch.equal(support.upper, upper) and support.num_updates.item() == 302
+    y[0] = centre + 1.2 * half  # outside: the interval grows
+    support.update(y)
+    assert support.upper.item() > upper.item() and support.num_updates.item() == 303
 
 
 def test_adaptive_step_descends_the_projection_error():

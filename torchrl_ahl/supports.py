@@ -23,6 +23,7 @@ is done on the device (``torch.where``), without a host sync.
 
 from __future__ import annotations
 
+import functools
 import math
 from statistics import NormalDist
 from typing import Literal
@@ -43,6 +44,7 @@ __all__ = [
     "RunningStatsSupport",
     "TwoSidedAdaptiveSupport",
     "DySELSupport",
+    "quiet_reach",
 ]
 
 Encoding = Literal["hl_gauss", "two_hot"]
@@ -513,6 +515,68 @@ class FixedSupport(IntervalSupport):
     """
 
 
+@functools.lru_cache(maxsize=256)
+def quiet_reach(num_bins: int, sigma_ratio: float, step_bound: float) -> float:
+    """How far from the centre, in half-widths, every HL-Gauss target of a batch may lie for
+    :class:`AdaptiveSupport`'s gradient of ``log xi`` (paper objective, ``targets="all"``) to
+    stay at most ``step_bound`` in size: the largest ``tau`` with
+    ``(m^2 / 2) max_{|t| <= tau} |c(t)| <= step_bound`` (pass ``step_bound = eps / (8 lr)``
+    for a step below an eighth of the dtype's resolution); ``-inf`` if none qualifies.
+
+    ``c(t) = (G(t) - t) (G(t) - t G'(t))`` is one target's term of
+    :meth:`AdaptiveSupport.support_loss_grad` (``t = (y - c) / xi``, ``G`` the value the
+    histogram of ``t`` represents, all in half-widths), bounded from first principles for a
+    target at least ``D = (1 - tau) / sigma`` standard deviations from both edges, with
+    ``w = 2 / m``, ``sigma = sigma_ratio w``, ``q = exp(-2 pi^2 sigma_ratio^2)``:
+
+    - discretisation (Poisson summation of the sawtooth ``Q(x) - x``, the bin centre a value
+      falls in minus the value, over the whole grid of bins; Sheppard 1898, Janson 2006):
+      ``|E[Q(X)] - t| <= e0 = (w / pi) sum_k q^(k^2) / k`` and its derivative
+      ``|d E[Q(X)] / dt - 1| <= e1 = 2 sum_k q^(k^2)``;
+    - truncation to the ``m`` bins of the support, each edge ``D`` sigmas away, tail
+      ``T = Phi(-D)``, density ``phi(D)``, ``Z >= 1 - 2 T``:
+      ``|G - t| <= g0 = (e0 + 2 (sigma phi(D) + (w / 2) T)) / Z`` and
+      ``|G' - 1| <= g1 = (e1 + 2 T + 2 (T + (w / sigma) phi(D)) + 4 phi(D) / sigma) / Z``;
+    - ``|c(t)| <= g0 (g0 + g1)`` for ``|t| <= 1``.
+
+    ``tests/test_supports_learned.py`` checks the bound against the exact ``c(t)`` in float64.
+    The two-hot encoding needs none of this: there ``c(t) = 0`` exactly inside the outer
+    centres.
+    """
+    w = 2.0 / num_bins
+    sigma = sigma_ratio * w
+    q = math.exp(-2.0 * math.pi**2 * sigma_ratio**2)
+    e0 = e1 = 0.0
+    for k in range(1, 10_000):
+        term = q ** (k * k)
+        e0 += term / k
+        e1 += term
+        if term < 1e-300 or term < 1e-17 * e1:
+            break
+    e0 *= w / math.pi
+    e1 *= 2.0
+    scale = 0.5 * num_bins * num_bins
+
+    def bound(d: float) -> float:
+        phi = math.exp(-0.5 * d * d) / math.sqrt(2.0 * math.pi)
+        tail = 0.5 * math.erfc(d / math.sqrt(2.0))
+        z = 1.0 - 2.0 * tail
+        if z <= 0.0:
+            return math.inf
+        g0 = (e0 + 2.0 * (sigma * phi + 0.5 * w * tail)) / z
+        g1 = (e1 + 2.0 * tail + 2.0 * (tail + (w / sigma) * phi) + 4.0 * phi / sigma) / z
+        return scale * g0 * (g0 + g1)
+
+    far = 40.0  # phi(40) underflows: the discretisation alone
+    if not bound(far) <= step_bound:
+        return -math.inf
+    near = 0.0
+    for _ in range(100):  # bisection on D: the bound decreases with the distance
+        mid = 0.5 * (near + far)
+        near, far = (mid, far) if bound(mid) > step_bound else (near, mid)
+    return 1.0 - far * sigma
+
+
 class AdaptiveSupport(IntervalSupport):
     """AHL-Gaussian: an interval learned by minimising the projection error of the targets.
 
@@ -537,9 +601,15 @@ class AdaptiveSupport(IntervalSupport):
       are: one target in 256 at 1.5 half-widths already saturates the clip, and rewards of
       1e12 take thousands of updates to cover;
     - **it stays centred where it started** (unless ``track_centre``): on one-signed values
-      (``[-1000, 0]``) half of the bins lie on the other side of 0, unused.
+      (``[-1000, 0]``) half of the bins lie on the other side of 0, unused;
+    - **a covered batch leaves it bitwise where it is**: with every target within
+      :func:`quiet_reach` of the centre (at the defaults, in float32: 86% of the half-width
+      at 51 bins, 93% at 101) the exact step is provably below an eighth of the dtype's
+      resolution, and the eager CPU update skips it (one host sync; GPUs and
+      ``torch.compile`` take the step, which rounds to the same interval up to the last bits
+      of its re-centring).
 
-    :class:`TwoSidedAdaptiveSupport` is this package's answer to all three.
+    :class:`TwoSidedAdaptiveSupport` is this package's answer to the first three.
 
     Choices the paper leaves open, made here (all configurable):
 
@@ -721,23 +791,41 @@ class AdaptiveSupport(IntervalSupport):
             per_target = torch.where(outside, per_target, torch.zeros_like(per_target))
         return (0.5 * m * m / max(n, 1)) * per_target.sum()
 
+    def _quiet_reach(self, dtype: torch.dtype) -> float:
+        """How far from the centre (in half-widths) every target of a batch may lie for the
+        update to leave an interval of ``dtype`` where it is: with ``targets="outside"`` or
+        two-hot, the outer centres (each such target adds exactly 0 to the gradient); with the
+        paper's objective on HL-Gauss, where the step of ``log xi`` (hence the interval's
+        relative change) is provably below ``eps / 8`` of ``dtype`` (:func:`quiet_reach`): the
+        exact update would round back to the interval it started from. ``-inf`` (never) where
+        the bound allows no target at all (``sigma_ratio`` below about 0.7 in float32, every
+        float64 support)."""
+        if self.targets == "outside" or self.encoding == "two_hot":
+            return 1.0 - 1.0 / self.num_bins
+        step_bound = torch.finfo(dtype).eps / 8.0 / self.lr
+        return quiet_reach(self.num_bins, self.sigma_ratio, step_bound)
+
     def _update(
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
         with torch.no_grad():
             centre, half = self.centre, self.half_width
             if (
-                self.targets == "outside"
-                and not self.track_centre
+                not self.track_centre
                 and target.device.type == "cpu"
                 and not torch.compiler.is_compiling()
             ):
-                # eager CPU shortcut (a host sync is free there): with no target beyond the
-                # outer centres the gradient is exactly 0 and the interval stays where it is
-                outer = (1.0 - 1.0 / self.num_bins) * half
-                if not bool(((target - centre).abs() > outer).any()):
-                    self.num_updates.add_(accept)
-                    return
+                # eager CPU shortcut (a host sync is free there): with every target within
+                # the quiet reach the step is below the dtype's resolution (exactly 0 with
+                # targets="outside" or two-hot) and the interval stays where it is
+                reach = self._quiet_reach(half.dtype)
+                if reach > 0.0 and target.numel() > 0:
+                    # t = (y - c) / xi of the extreme targets, rounded as _loss_grad rounds
+                    # every target's (monotone: the extremes bound every other)
+                    low, high = ((torch.stack(torch.aminmax(target)) - centre) / half).tolist()
+                    if -reach <= low and high <= reach:
+                        self.num_updates.add_(accept)
+                        return
             grad = self._loss_grad(target, centre, half)
             # -lr times the clamped gradient: the step of log xi, a relative step of xi
             # clamped: finite unless NaN, and a NaN half-width is refused (and counted) by
