@@ -1,5 +1,6 @@
 """End-to-end frames per second of the recipes: collection, replay buffer and updates, as
-:func:`recipes.loop.train` runs them (logging, evaluation and checkpoints aside).
+:func:`recipes.loop.train` runs them (logging, evaluation and checkpoints aside; so too the
+losses' diagnostics in eager steps, which ``train`` computes for the logged updates only).
 
 Every combination of recipe (``dqn`` on CartPole, ``sac`` and ``td3`` on Pendulum, each with
 its config's defaults), loss group and mode (``eager``, ``compiled``: ``compile.enabled=true``,
@@ -38,6 +39,7 @@ from torchrl.collectors import Collector, MultiSyncCollector  # noqa: E402
 from torchrl.data import TensorDictReplayBuffer  # noqa: E402
 
 from recipes import dqn, sac, td3  # noqa: E402
+from recipes.compiling import traced  # noqa: E402
 from recipes.config import LOSSES, check_config, resolve_device, seed_everything  # noqa: E402
 from recipes.environments import make_env  # noqa: E402
 from recipes.loop import (  # noqa: E402
@@ -76,6 +78,9 @@ class Pipeline:
     reward_scaling: SimbaV2RewardScaling | None = None
     #: updates before the CUDA graphs are captured, which warming up must pass
     capture_after: int = 0
+    #: ``learn``'s ``diagnostics``: off in eager steps, as ``train`` runs the updates no log
+    #: point logs; ``None`` (left on) in compiled or captured ones, as ``train`` leaves them
+    diagnostics: bool | None = False
     updates: int = 0
     frames: int = 0
     seconds: list[float] = field(default_factory=list)
@@ -97,7 +102,13 @@ class Pipeline:
             if len(self.buffer) >= self.batch_size:
                 n = self.schedule(batch.numel())
                 _, self.updates = learn(
-                    self.agent, self.buffer, n, self.updates, self.device, self.reward_scaling
+                    self.agent,
+                    self.buffer,
+                    n,
+                    self.updates,
+                    self.device,
+                    self.reward_scaling,
+                    diagnostics=self.diagnostics,
                 )
                 self.collector.update_policy_weights_()
             self.agent.after_batch(self.frames + frames)
@@ -142,6 +153,7 @@ def build_pipeline(
             if mode == "cudagraphs"
             else 0
         ),
+        diagnostics=None if traced(cfg) else False,
     )
 
 
