@@ -195,10 +195,26 @@ def test_a_batch_inside_the_quiet_reach_leaves_the_interval_exactly_where_it_was
     torch.testing.assert_close(dense.lower, lower, rtol=1e-5, atol=0)  # a few ulps
     support.update(torch.empty(0))  # an empty batch: counted, nothing moves
     support.update(torch.tensor(centre))  # one 0-dim target
-    assert torch.equal(support.upper, upper) and support.num_updates.item() == 302
+    assert torch.equal(support.lower, lower) and torch.equal(support.upper, upper)
+    assert support.num_updates.item() == 302
     y[0] = centre + 1.2 * half  # outside: the interval grows
     support.update(y)
     assert support.upper.item() > upper.item() and support.num_updates.item() == 303
+
+
+def test_an_interval_below_the_width_floor_is_widened_by_the_update_on_every_path(monkeypatch):
+    """The quiet shortcut skips only a step that would leave the interval as it is: one
+    narrower than the floor every update keeps (half-width 1e-3) is widened to it, on the eager
+    CPU path as on the dense one, even for targets at its centre."""
+    ends = []
+    for dense in (False, True):
+        support = AdaptiveSupport(-1e-4, 1e-4, 51)
+        with monkeypatch.context() as m:
+            if dense:
+                m.setattr(torch.compiler, "is_compiling", lambda: True)
+            support.update(torch.zeros(8))
+        ends.append((support.lower.item(), support.upper.item()))
+    assert ends[0] == ends[1] == pytest.approx((-1e-3, 1e-3))
 
 
 def test_adaptive_step_descends_the_projection_error():

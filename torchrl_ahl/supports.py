@@ -519,9 +519,11 @@ class FixedSupport(IntervalSupport):
 def quiet_reach(num_bins: int, sigma_ratio: float, step_bound: float) -> float:
     """How far from the centre, in half-widths, every HL-Gauss target of a batch may lie for
     :class:`AdaptiveSupport`'s gradient of ``log xi`` (paper objective, ``targets="all"``) to
-    stay at most ``step_bound`` in size: the largest ``tau`` with
-    ``(m^2 / 2) max_{|t| <= tau} |c(t)| <= step_bound`` (pass ``step_bound = eps / (8 lr)``
-    for a step below an eighth of the dtype's resolution); ``-inf`` if none qualifies.
+    stay at most ``step_bound`` in size: a ``tau`` with
+    ``(m^2 / 2) max_{|t| <= tau} |c(t)| <= step_bound`` that the bound below certifies (a lower
+    bound on the largest; pass ``step_bound = eps / (8 lr)`` for a step below an eighth of the
+    dtype's resolution). Zero or negative (``-inf`` when even targets at the centre do not
+    qualify) where no target does.
 
     ``c(t) = (G(t) - t) (G(t) - t G'(t))`` is one target's term of
     :meth:`AdaptiveSupport.support_loss_grad` (``t = (y - c) / xi``, ``G`` the value the
@@ -539,7 +541,7 @@ def quiet_reach(num_bins: int, sigma_ratio: float, step_bound: float) -> float:
       ``|G' - 1| <= g1 = (e1 + 2 T + 2 (T + (w / sigma) phi(D)) + 4 phi(D) / sigma) / Z``;
     - ``|c(t)| <= g0 (g0 + g1)`` for ``|t| <= 1``.
 
-    ``tests/test_supports_learned.py`` checks the bound against the exact ``c(t)`` in float64.
+    ``tests/test_supports.py`` checks the bound against the exact ``c(t)`` in float64.
     The two-hot encoding needs none of this: there ``c(t) = 0`` exactly inside the outer
     centres.
     """
@@ -606,8 +608,9 @@ class AdaptiveSupport(IntervalSupport):
       :func:`quiet_reach` of the centre (at the defaults, in float32: 86% of the half-width
       at 51 bins, 93% at 101) the exact step is provably below an eighth of the dtype's
       resolution, and the eager CPU update skips it (one host sync; GPUs and
-      ``torch.compile`` take the step, which rounds to the same interval up to the last bits
-      of its re-centring).
+      ``torch.compile`` take the step, which rounds to the same half-width, and re-centre the
+      interval, which can move its ends by an ulp). Not an interval narrower than the floors
+      every update keeps (a half-width of 1e-3): the full update widens it.
 
     :class:`TwoSidedAdaptiveSupport` is this package's answer to the first three.
 
@@ -795,15 +798,32 @@ class AdaptiveSupport(IntervalSupport):
         """How far from the centre (in half-widths) every target of a batch may lie for the
         update to leave an interval of ``dtype`` where it is: with ``targets="outside"`` or
         two-hot, the outer centres (each such target adds exactly 0 to the gradient); with the
-        paper's objective on HL-Gauss, where the step of ``log xi`` (hence the interval's
+        paper's objective on HL-Gauss, where the step of ``log xi`` (hence the half-width's
         relative change) is provably below ``eps / 8`` of ``dtype`` (:func:`quiet_reach`): the
-        exact update would round back to the interval it started from. ``-inf`` (never) where
-        the bound allows no target at all (``sigma_ratio`` below about 0.7 in float32, every
-        float64 support)."""
+        exactly computed half-width would round back to the one it started from. Not positive
+        (never) where the bound allows no target at all (every float64 support; in float32 at
+        51 bins and lr 0.01, ``sigma_ratio`` below about 0.7)."""
         if self.targets == "outside" or self.encoding == "two_hot":
             return 1.0 - 1.0 / self.num_bins
         step_bound = torch.finfo(dtype).eps / 8.0 / self.lr
         return quiet_reach(self.num_bins, self.sigma_ratio, step_bound)
+
+    def _is_quiet(self, target: Tensor, centre: Tensor, half: Tensor) -> bool:
+        """Whether the update may leave the interval as it is: the half-width is above the
+        floors :meth:`_set_centred` would raise it to, and the batch is empty (a gradient of
+        exactly 0) or every target lies within :meth:`_quiet_reach`. Syncs with the host."""
+        floor = max(_MIN_HALF_WIDTH, self._resolvable_half_width(centre).item())
+        if not half.item() > floor:
+            return False
+        if target.numel() == 0:
+            return True
+        reach = self._quiet_reach(half.dtype)
+        if not reach > 0.0:
+            return False
+        # t = (y - c) / xi of the extreme targets, rounded as _loss_grad rounds every target's
+        # (monotone: the extremes bound every other)
+        low, high = ((torch.stack(torch.aminmax(target)) - centre) / half).tolist()
+        return -reach <= low and high <= reach
 
     def _update(
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
@@ -815,17 +835,10 @@ class AdaptiveSupport(IntervalSupport):
                 and target.device.type == "cpu"
                 and not torch.compiler.is_compiling()
             ):
-                # eager CPU shortcut (a host sync is free there): with every target within
-                # the quiet reach the step is below the dtype's resolution (exactly 0 with
-                # targets="outside" or two-hot) and the interval stays where it is
-                reach = self._quiet_reach(half.dtype)
-                if reach > 0.0 and target.numel() > 0:
-                    # t = (y - c) / xi of the extreme targets, rounded as _loss_grad rounds
-                    # every target's (monotone: the extremes bound every other)
-                    low, high = ((torch.stack(torch.aminmax(target)) - centre) / half).tolist()
-                    if -reach <= low and high <= reach:
-                        self.num_updates.add_(accept)
-                        return
+                # eager CPU shortcut (a host sync is free there)
+                if self._is_quiet(target, centre, half):
+                    self.num_updates.add_(accept)
+                    return
             grad = self._loss_grad(target, centre, half)
             # -lr times the clamped gradient: the step of log xi, a relative step of xi
             # clamped: finite unless NaN, and a NaN half-width is refused (and counted) by
