@@ -812,18 +812,16 @@ class AdaptiveSupport(IntervalSupport):
         """Whether the update may leave the interval as it is: the half-width is above the
         floors :meth:`_set_centred` would raise it to, and the batch is empty (a gradient of
         exactly 0) or every target lies within :meth:`_quiet_reach`. Syncs with the host."""
-        floor = max(_MIN_HALF_WIDTH, self._resolvable_half_width(centre).item())
-        if not half.item() > floor:
-            return False
-        if target.numel() == 0:
-            return True
-        reach = self._quiet_reach(half.dtype)
-        if not reach > 0.0:
-            return False
-        # t = (y - c) / xi of the extreme targets, rounded as _loss_grad rounds every target's
-        # (monotone: the extremes bound every other)
-        low, high = ((torch.stack(torch.aminmax(target)) - centre) / half).tolist()
-        return -reach <= low and high <= reach
+        if target.numel() > 0:
+            reach = self._quiet_reach(half.dtype)
+            if not reach > 0.0:
+                return False
+            # t = (y - c) / xi of the extreme targets, rounded as _loss_grad rounds every
+            # target's (monotone: the extremes bound every other)
+            low, high = ((torch.stack(torch.aminmax(target)) - centre) / half).tolist()
+            if not -reach <= low <= high <= reach:
+                return False
+        return half.item() > max(_MIN_HALF_WIDTH, self._resolvable_half_width(centre).item())
 
     def _update(
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
