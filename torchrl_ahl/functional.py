@@ -75,13 +75,17 @@ def bin_centres(edges: Tensor) -> Tensor:
 def _promoted(*tensors: Tensor) -> torch.dtype:
     dtype = tensors[0].dtype
     for t in tensors[1:]:
-        dtype = torch.promote_types(dtype, t.dtype)
+        if t.dtype != dtype:  # torch.promote_types is an operator call: only where needed
+            dtype = torch.promote_types(dtype, t.dtype)
     return dtype
 
 
 def _compute_dtype(*tensors: Tensor) -> torch.dtype:
     # half precision has too little range for the Gaussian tails
-    return torch.promote_types(_promoted(*tensors), torch.float32)
+    dtype = _promoted(*tensors)
+    if dtype in (torch.float32, torch.float64):  # the hot path's, without an operator call
+        return dtype
+    return torch.promote_types(dtype, torch.float32)
 
 
 def _out_dtype(*tensors: Tensor) -> torch.dtype:

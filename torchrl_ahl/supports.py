@@ -53,6 +53,12 @@ ENCODINGS = ("hl_gauss", "two_hot")
 _MIN_HALF_WIDTH = 1e-3
 
 
+def _constant(x: Tensor) -> Tensor:
+    """``x`` detached, without an operator call when it carries no graph (the intervals'
+    buffers: every decode and encoding reads them)."""
+    return x.detach() if x.requires_grad else x
+
+
 def _check_finite(name: str, value: float) -> float:
     if not isinstance(value, (int, float)) or isinstance(value, bool):
         raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
@@ -230,6 +236,10 @@ class Support(nn.Module):
     def centres(self) -> Tensor:
         """Bin centres, shape ``(num_bins,)``."""
         lower, upper = self._bounds()
+        # detached even when nothing requires grad: under torch.compile, AOTAutograd may
+        # otherwise recompute the centres in the backward pass from the interval's buffers,
+        # which the support's update has overwritten by then (TD3 decodes for its actor loss
+        # before the update): wrong actor gradients (tests/test_compile.py caught it)
         return self._centres(lower, upper).detach()
 
     @property
@@ -267,7 +277,7 @@ class Support(nn.Module):
     def encode(self, target: Tensor) -> Tensor:
         """Target probabilities, shape ``target.shape + (num_bins,)``."""
         lower, upper = self._bounds()
-        return self._probs(self._to_space(target), lower.detach(), upper.detach())
+        return self._probs(self._to_space(target), _constant(lower), _constant(upper))
 
     def decode(self, logits: Tensor) -> Tensor:
         """Expected value of ``softmax(logits)`` over the centres, shape ``logits.shape[:-1]``,
@@ -286,7 +296,7 @@ class Support(nn.Module):
     def projection_error(self, target: Tensor) -> Tensor:
         """``E_p[z] - y`` for each target: the error the encoding itself makes."""
         lower, upper = self._bounds()
-        return self._projection_error(target, lower.detach(), upper.detach())
+        return self._projection_error(target, _constant(lower), _constant(upper))
 
     def truncated_mass(self, target: Tensor) -> Tensor:
         """``1 - Z``: the part of each target's Gaussian outside the support.
@@ -295,7 +305,7 @@ class Support(nn.Module):
         centres' range (they are clipped) and 0 inside.
         """
         lower, upper = self._bounds()
-        return self._truncated_mass(self._to_space(target), lower.detach(), upper.detach())
+        return self._truncated_mass(self._to_space(target), _constant(lower), _constant(upper))
 
     def _truncated_mass(self, y: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
         if self.encoding == "hl_gauss":  # 1 / (sqrt(2) sigma) of equal bins
