@@ -100,3 +100,29 @@ def test_a_tiny_cpu_clock_run_prints_every_method(capsys):
     assert "1 threads" in lines[0] and "cpu ms per update" in lines[0]
     rows = [line.split() for line in lines[2:]]
     assert [r[2] for r in rows] == ["mse", "hl_gauss"] and rows[0][4] == "1.000"
+
+
+def test_diagnostics_variants_are_the_categorical_losses_without_diagnostics(capsys):
+    """``--diagnostics off|both`` times each categorical method built with
+    ``log_diagnostics=False`` (``<method>-nodiag``), compared with ``hl_gauss-nodiag`` where
+    that was timed; the MSE losses are TorchRL's own, as they are."""
+    assert bench.labels(("mse", "hl_gauss", "ahl_gauss"), "on") == ("mse", "hl_gauss", "ahl_gauss")
+    assert bench.labels(("mse", "ahl_gauss"), "off") == ("mse", "ahl_gauss-nodiag")
+    assert bench.labels(("mse_bins", "hl_gauss"), "both") == (
+        "mse_bins",
+        "hl_gauss",
+        "hl_gauss-nodiag",
+    )
+    step, batch_fn = bench.make_update("sac", "ahl_gauss-nodiag", 11)
+    batch = batch_fn()
+    step(batch)
+    parts = bench.ALGOS["sac"]("ahl_gauss", 11, False)
+    assert parts[0].log_diagnostics is False
+    times = {"mse": [1.0, 1.0], "hl_gauss": [2.0, 2.0], "hl_gauss-nodiag": [1.5, 1.5],
+             "ahl_gauss-nodiag": [1.5, 3.0]}
+    line = bench.report("sac", 11, times)[-1].split()
+    assert line[2] == "ahl_gauss-nodiag" and line[-3] == "1.500"  # median of 1.0 and 2.0
+    bench.main(["--algos", "sac", "--bins", "11", "--repeats", "1", "--steps", "1",
+                "--methods", "mse", "ahl_gauss", "--diagnostics", "both"])
+    out = capsys.readouterr().out
+    assert "ahl_gauss-nodiag" in out and "ahl_gauss " in out
