@@ -50,6 +50,7 @@ from recipes.loop import (  # noqa: E402
     make_reward_scaling,
 )
 from recipes.replay import make_replay_buffer  # noqa: E402
+from torchrl_ahl.objectives import DiagnosticsSwitch  # noqa: E402
 from torchrl_ahl.rewards import SimbaV2RewardScaling  # noqa: E402
 
 BUILDERS = {"dqn": dqn.build, "sac": sac.build, "td3": td3.build}
@@ -153,7 +154,7 @@ def build_pipeline(
             if mode == "cudagraphs"
             else 0
         ),
-        diagnostics=None if traced(cfg) else False,
+        diagnostics=None if traced(cfg) or not isinstance(agent.loss, DiagnosticsSwitch) else False,
     )
 
 

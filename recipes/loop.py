@@ -381,10 +381,11 @@ def _loop(
 
     exit_flag.checkpoint = checkpoint_from_watchdog
     schedule = UpdateSchedule(cfg.optim.updates_per_batch, cfg.collector.frames_per_batch)
-    # the loss output logged at a log point is that of the batch's last update (every batch of
-    # a run that learns gets at least one: check_collector), so only that update computes the
-    # diagnostics; a compiled or captured step keeps them on (it would retrace, or replay what
-    # it captured)
+    # the loss output logged at a log point is that of the batch's last update (every batch
+    # holds frames_per_batch frames, check_collector, so each gets optim.updates_per_batch
+    # updates once the run learns; with 0 there is no loss output to log), so only that update
+    # computes the diagnostics; a compiled or captured step keeps them on (it would retrace, or
+    # replay what it captured)
     switch = isinstance(agent.loss, DiagnosticsSwitch) and not traced(cfg)
     loss_td = None
     for batch in _batches(collector, exit_flag):

@@ -176,3 +176,40 @@ def test_the_tensordict_free_call_returns_the_out_keys_without_diagnostics(name)
     assert len(values) == len(loss.out_keys)
     for key, value in zip(loss.out_keys, values, strict=True):
         torch.testing.assert_close(value, expected[key], msg=key)
+
+
+def test_c51_computes_its_loss_before_the_diagnostics_run_its_network():
+    """C51's diagnostics run its network twice: after the loss, so that a network drawing
+    random numbers (dropout, in training mode) computes the same loss with or without them."""
+    losses = []
+    for log in (True, False):
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(
+            MLP(in_features=OBS, out_features=51 * N_ACTIONS, num_cells=[16], dropout=0.5),
+            torch.nn.Unflatten(-1, (51, N_ACTIONS)),
+        )
+        actor = DistributionalQValueActor(
+            net, support=torch.linspace(-10.0, 10.0, 51), spec=OneHot(N_ACTIONS)
+        )
+        loss = C51DQNLoss(actor, gamma=0.99, log_diagnostics=log)
+        torch.manual_seed(1)
+        losses.append(loss(_data(True, 0))["loss"])
+    assert torch.equal(losses[0], losses[1])
+
+
+@pytest.mark.parametrize("name", ["ahl_dqn", "mse_sac", "ahl_td3"])
+def test_out_keys_follow_the_switch_again_after_a_selection_is_reset(name):
+    _, discrete, added = LOSSES[name]
+    loss = _build(name)
+    full = list(loss.out_keys)
+    assert loss.out_keys_source == full
+    loss.select_out_keys(full[0])
+    assert loss.out_keys == [full[0]] and loss.out_keys_source == full
+    loss.reset_out_keys()
+    assert loss.out_keys == full
+    loss.log_diagnostics = False  # the reset wrote the full list back: no selection is left
+    assert loss.out_keys == loss.out_keys_source == [k for k in full if k not in added]
+    data = _data(discrete, 0)
+    kwargs = {"_".join(k) if isinstance(k, tuple) else k: data.get(k) for k in loss.in_keys}
+    values = loss(**kwargs)  # the tensordict-free call returns the out_keys it has now
+    assert len(values if isinstance(values, tuple) else (values,)) == len(loss.out_keys)

@@ -28,6 +28,7 @@ from torchrl_ahl import functional as F
 from torchrl_ahl.objectives import (
     SAC_LOSS_KEYS,
     TARGET_KEYS,
+    TD3_LOSS_KEYS,
     DiagnosticsSwitch,
     DQNTargetMixin,
     check_batch,
@@ -151,7 +152,7 @@ class MSETD3Loss(DiagnosticsSwitch, TD3Loss):
     ``TD3Loss``, plus ``log_diagnostics`` (see
     :class:`~torchrl_ahl.objectives.DiagnosticsSwitch`)."""
 
-    _loss_keys = tuple(TD3Loss.out_keys)
+    _loss_keys = TD3_LOSS_KEYS
     _diagnostic_keys = TARGET_KEYS
 
     def __init__(self, actor_network: nn.Module, qvalue_network: nn.Module, **kwargs) -> None:
@@ -220,9 +221,9 @@ class C51DQNLoss(DiagnosticsSwitch, DistributionalDQNLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """``DistributionalDQNLoss.forward`` plus the diagnostics."""
         check_batch(self, tensordict)
-        diagnostics = self._diagnostics(tensordict) if self.log_diagnostics else {}
         td_out = super().forward(tensordict)
-        td_out.update(diagnostics)
+        if self.log_diagnostics:  # after the loss: a network that draws random numbers
+            td_out.update(self._diagnostics(tensordict))  # computes the same loss either way
         return td_out
 
     @torch.no_grad()

@@ -90,6 +90,16 @@ TARGET_KEYS = ("target_min", "target_max")
 too)."""
 SAC_LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
 """``SACLoss``'s outputs (SAC v2), before the diagnostics."""
+TD3_LOSS_KEYS = (
+    "loss_actor",
+    "loss_qvalue",
+    "pred_value",
+    "state_action_value_actor",
+    "next_state_value",
+    "target_value",
+)
+"""``TD3Loss``'s outputs, before the diagnostics (torchrl 0.15.0's ``TD3Loss.out_keys``; a
+literal: once a ``TD3Loss`` is built, TensorDict replaces that class attribute by a property)."""
 
 
 def check_batch(loss: nn.Module, tensordict: TensorDictBase) -> None:
@@ -206,7 +216,8 @@ class DiagnosticsSwitch:
     baselines: the latter only) beside the loss terms. Off, it computes and returns the loss
     terms only: the same losses, gradients, priorities and support update, bitwise (the
     diagnostics are detached and move nothing), without their cost (SAC at 51 bins: about 3%
-    of an update on a CPU; C51: two more forward passes of the network). A training loop that
+    of an update on a CPU; C51: two more forward passes of the network, after its loss, so that
+    a network with dropout draws other random numbers only after the update's). A training loop that
     logs every few thousand updates turns them on for the update it logs only, as the recipes
     do. ``out_keys`` follows the switch unless set explicitly.
     """
@@ -239,13 +250,20 @@ class DiagnosticsSwitch:
         """The loss terms, then the diagnostics when :attr:`log_diagnostics` is on (or the keys
         set explicitly, e.g. by ``select_out_keys``)."""
         keys = self.__dict__.get("_out_keys")
-        if keys is not None:
-            return keys
-        return [*self._loss_keys, *(self._diagnostic_keys if self.log_diagnostics else ())]
+        return self.out_keys_source if keys is None else keys
 
     @out_keys.setter
     def out_keys(self, values) -> None:
-        self.__dict__["_out_keys"] = values
+        # the full list (reset_out_keys writes it back) is no selection: out_keys follows the
+        # switch again
+        values = None if values is None else list(values)
+        self.__dict__["_out_keys"] = None if values == self.out_keys_source else values
+
+    @property
+    def out_keys_source(self) -> list:
+        """Every key a forward writes, before ``select_out_keys``: the loss terms, then the
+        diagnostics when :attr:`log_diagnostics` is on."""
+        return [*self._loss_keys, *(self._diagnostic_keys if self.log_diagnostics else ())]
 
 
 class _CategoricalCriticMixin(DiagnosticsSwitch):
@@ -833,7 +851,7 @@ class AHLGaussianTD3Loss(_CategoricalCriticMixin, TD3Loss):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    _loss_keys = tuple(TD3Loss.out_keys)
+    _loss_keys = TD3_LOSS_KEYS
 
     def __init__(
         self,

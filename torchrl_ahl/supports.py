@@ -617,7 +617,7 @@ class AdaptiveSupport(IntervalSupport):
     - **a covered batch leaves it bitwise where it is**: with every target within
       :func:`quiet_reach` of the centre (at the defaults, in float32: 86% of the half-width
       at 51 bins, 93% at 101) the exact step is provably below an eighth of the dtype's
-      resolution, and the eager CPU update skips it (one host sync; GPUs and
+      resolution, and the eager CPU update skips it (three host syncs, free on a CPU; GPUs and
       ``torch.compile`` take the step, which rounds to the same half-width, and re-centre the
       interval, which can move its ends by an ulp). Not an interval narrower than the floors
       every update keeps (a half-width of 1e-3): the full update widens it.
@@ -810,9 +810,9 @@ class AdaptiveSupport(IntervalSupport):
         two-hot, the outer centres (each such target adds exactly 0 to the gradient); with the
         paper's objective on HL-Gauss, where the step of ``log xi`` (hence the half-width's
         relative change) is provably below ``eps / 8`` of ``dtype`` (:func:`quiet_reach`): the
-        exactly computed half-width would round back to the one it started from. Not positive
-        (never) where the bound allows no target at all (every float64 support; in float32 at
-        51 bins and lr 0.01, ``sigma_ratio`` below about 0.7)."""
+        exactly computed step moves the half-width, and each end, by less than ``eps / 8`` of
+        the half-width. Not positive (never) where the bound allows no target at all (every
+        float64 support; in float32 at 51 bins and lr 0.01, ``sigma_ratio`` 0.65 and below)."""
         if self.targets == "outside" or self.encoding == "two_hot":
             return 1.0 - 1.0 / self.num_bins
         step_bound = torch.finfo(dtype).eps / 8.0 / self.lr
