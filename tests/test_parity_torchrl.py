@@ -388,3 +388,29 @@ def test_copied_torchrl_source_is_unchanged(name):
         f"TorchRL's {name} changed: torchrl_ahl/objectives.py holds a modified copy of the "
         "torchrl 0.15.0 version; port the change there, then update this hash"
     )
+
+
+def test_the_copied_output_keys_are_torchrls():
+    """TD3's and SAC's outputs before the diagnostics are literals (TensorDict turns
+    ``TD3Loss.out_keys`` into a property once a TD3Loss is built, so reading it at import time
+    broke importing this package afterwards): they must be what TorchRL's losses write."""
+    import subprocess
+    import sys
+
+    from torchrl_ahl.objectives import SAC_LOSS_KEYS, TD3_LOSS_KEYS
+
+    spec = Bounded(-1.0, 1.0, (ACT,))
+    critic = ValueOperator(
+        MLP(in_features=OBS + ACT, out_features=1), in_keys=["observation", "action"]
+    )
+    td3 = TD3Loss(
+        Actor(MLP(in_features=OBS, out_features=ACT), spec=spec), critic, action_spec=spec
+    )
+    assert list(TD3_LOSS_KEYS) == list(td3.out_keys)
+    actor, spec = sac_actor(OBS, ACT)
+    assert list(SAC_LOSS_KEYS) == list(SACLoss(actor, critic, action_spec=spec).out_keys)
+    script = "from torchrl.objectives import TD3Loss; TD3Loss.__new__(TD3Loss); import torchrl_ahl"
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr[-1000:]
