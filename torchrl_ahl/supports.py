@@ -236,10 +236,12 @@ class Support(nn.Module):
     def centres(self) -> Tensor:
         """Bin centres, shape ``(num_bins,)``."""
         lower, upper = self._bounds()
-        # detached even when nothing requires grad: under torch.compile, AOTAutograd may
-        # otherwise recompute the centres in the backward pass from the interval's buffers,
-        # which the support's update has overwritten by then (TD3 decodes for its actor loss
-        # before the update): wrong actor gradients (tests/test_compile.py caught it)
+        # detached even when nothing requires grad: under torch.compile, AOTAutograd's min-cut
+        # partitioner may otherwise recompute the centres in the backward pass from the
+        # interval's buffers, which the support's update has overwritten by then (TD3 decodes
+        # for its actor loss before the update): actor gradients 5% off in torch 2.14
+        # (tests/test_compile.py caught it; pytorch/pytorch#197039, open, proposes to pin such
+        # reads)
         return self._centres(lower, upper).detach()
 
     @property
