@@ -702,6 +702,7 @@ class AdaptiveSupport(IntervalSupport):
         d_scale = -2.0 * k / math.sqrt(math.pi)
         self._register_constant("_d_value", d_scale * d_v)
         self._register_constant("_d_total", d_scale * d_total)
+        self._register_constant("_zero", torch.zeros((), dtype=torch.float64))
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
 
     def _bounds_of(self, log_half_width: Tensor) -> tuple[Tensor, Tensor]:
@@ -771,9 +772,12 @@ class AdaptiveSupport(IntervalSupport):
 
     def _loss_grad(self, target: Tensor, centre: Tensor, half: Tensor) -> Tensor:
         """:meth:`support_loss_grad` on the interval ``[centre - half, centre + half]``."""
+        return self._grad_of(((target - centre) / half).reshape(-1))
+
+    def _grad_of(self, t: Tensor) -> Tensor:
+        """:meth:`_loss_grad` of the targets ``t = (y - c) / xi``, a flat tensor."""
         m = self.num_bins
-        n = target.numel()
-        t = ((target - centre) / half).reshape(-1)
+        n = t.numel()
         outer = 1.0 - 1.0 / m  # the outer centres, in half-widths
         outside = None
         if self.targets == "outside":
@@ -793,9 +797,11 @@ class AdaptiveSupport(IntervalSupport):
             mass = F._bin_mass_of_clamped(z)
             total = mass.sum(-1)
             value = (mass @ self._constant("_half_centres", t.dtype)) / total
-            g = torch.exp(-z * z)
+            # exp(-z^2), with -z^2 as one addcmul (bitwise -(z * z))
+            g = torch.exp(torch.addcmul(self._constant("_zero", z.dtype), z, z, value=-1.0))
             d_mass_v = g @ self._constant("_d_value", t.dtype)
-            d_value = (d_mass_v - value * (g @ self._constant("_d_total", t.dtype))) / total
+            d_total = g @ self._constant("_d_total", t.dtype)
+            d_value = torch.addcmul(d_mass_v, value, d_total, value=-1.0) / total
             d_value = d_value * (clipped == t)  # a target clipped 8 sigmas out: G' = 0
         else:
             value = t.clamp(-outer, outer)
@@ -820,18 +826,17 @@ class AdaptiveSupport(IntervalSupport):
         step_bound = torch.finfo(dtype).eps / 8.0 / self.lr
         return quiet_reach(self.num_bins, self.sigma_ratio, step_bound)
 
-    def _is_quiet(self, target: Tensor, centre: Tensor, half: Tensor) -> bool:
+    def _is_quiet(self, t: Tensor, centre: Tensor, half: Tensor) -> bool:
         """Whether the update may leave the interval as it is: the half-width is above the
         floors :meth:`_set_centred` would raise it to, and the batch is empty (a gradient of
-        exactly 0) or every target lies within :meth:`_quiet_reach`. Syncs with the host."""
-        if target.numel() > 0:
+        exactly 0) or every target ``t = (y - c) / xi`` (as :meth:`_grad_of` reads them) lies
+        within :meth:`_quiet_reach`. Syncs with the host."""
+        if t.numel() > 0:
             reach = self._quiet_reach(half.dtype)
             if not reach > 0.0:
                 return False
-            # t = (y - c) / xi of the extreme targets, rounded as _loss_grad rounds every
-            # target's (monotone: the extremes bound every other)
-            low, high = ((torch.stack(torch.aminmax(target)) - centre) / half).tolist()
-            if not -reach <= low <= high <= reach:
+            low, high = torch.aminmax(t)
+            if not -reach <= low.item() <= high.item() <= reach:
                 return False
         return half.item() > max(_MIN_HALF_WIDTH, self._resolvable_half_width(centre).item())
 
@@ -840,16 +845,17 @@ class AdaptiveSupport(IntervalSupport):
     ) -> None:
         with torch.no_grad():
             centre, half = self.centre, self.half_width
+            t = ((target - centre) / half).reshape(-1)
             if (
                 not self.track_centre
                 and target.device.type == "cpu"
                 and not torch.compiler.is_compiling()
             ):
                 # eager CPU shortcut (a host sync is free there)
-                if self._is_quiet(target, centre, half):
+                if self._is_quiet(t, centre, half):
                     self.num_updates.add_(accept)
                     return
-            grad = self._loss_grad(target, centre, half)
+            grad = self._grad_of(t)
             # -lr times the clamped gradient: the step of log xi, a relative step of xi
             # clamped: finite unless NaN, and a NaN half-width is refused (and counted) by
             # _set_centred's check like any interval that does not fit the dtype
