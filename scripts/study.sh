@@ -17,13 +17,19 @@
 #
 # Every run is a resumable recipe run under study/<question>/: relaunching this script after a
 # kill resumes the unfinished runs from their last checkpoint and skips the finished ones.
+# STUDY_DRY_RUN=1 prints each run's command instead of running it.
 # STUDY_JOBS (default 2) runs in parallel, one torch thread each. Q1_SEEDS, Q2_SEEDS,
 # Q2_LONG_SEEDS, Q3_SEEDS (Hydra sweep lists such as 0,1,2) change a question's seeds without
 # touching finished runs; Q1_ENVS (default Hopper-v5,HalfCheetah-v5) restricts Q1 to some tasks.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
-PY=.venv/bin/python
+if [ -n "${STUDY_DRY_RUN:-}" ]; then
+  # print each run's command instead of running it (tests/test_studies.py composes them all)
+  PY="echo .venv/bin/python"
+else
+  bash scripts/setup.sh
+  PY=.venv/bin/python
+fi
 export OMP_NUM_THREADS=1 RL_WARNINGS=${RL_WARNINGS:-False}
 JOBS=${STUDY_JOBS:-2}
 COMMON=(-m hydra/launcher=local "hydra.launcher.n_jobs=$JOBS" logger.progress=false)

@@ -31,14 +31,20 @@
 # study2/<question>/: relaunching resumes the unfinished runs and skips the finished ones; in a
 # fresh checkout the complete runs' committed logs (docs/study2) are copied back first, so the
 # finished cells are not rerun.
+# STUDY_DRY_RUN=1 prints each run's command instead of running it.
 # STUDY_JOBS (default 2) runs in parallel, one torch thread each; SEEDS (default 0,1,2,3,4),
 # Q1_ENVS (default Hopper-v5,Walker2d-v5), Q2_GAMES (Breakout,SpaceInvaders,Asterix) and
 # PENDULUM_LOSSES, Hydra sweep lists, and PENDULUM_SCALES (default "1 100 0.01") narrow a launch
 # without touching finished runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
-PY=.venv/bin/python
+if [ -n "${STUDY_DRY_RUN:-}" ]; then
+  # print each run's command instead of running it (tests/test_studies.py composes them all)
+  PY="echo .venv/bin/python"
+else
+  bash scripts/setup.sh
+  PY=.venv/bin/python
+fi
 export OMP_NUM_THREADS=1 RL_WARNINGS=${RL_WARNINGS:-False}
 JOBS=${STUDY_JOBS:-2}
 SEEDS=${SEEDS:-0,1,2,3,4}
@@ -161,7 +167,7 @@ report() {
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(all)
 [ "${steps[*]}" = all ] && steps=(q1 q3_cartpole q3_first q1_methods q3_pendulum q1_starts q2 export report)
-restore_logs
+[ -n "${STUDY_DRY_RUN:-}" ] || restore_logs
 for step in "${steps[@]}"; do
   case "$step" in
     q1|q1_methods|q1_starts|q2|q3|q3_cartpole|q3_first|q3_pendulum|report) "$step" ;;
