@@ -6,6 +6,7 @@ a clean exit or submitit's requeue."""
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import random
 import shutil
@@ -159,6 +160,13 @@ class GracefulExit:
             timer = threading.Timer(self.grace_s, self._stuck)
             timer.daemon = True
             timer.start()
+            # should even the watchdog not get to run (a thread holding the interpreter in C
+            # code), every thread's traceback goes to stderr after four grace periods: from C,
+            # without the interpreter, so that a hang says where it is
+            try:
+                faulthandler.dump_traceback_later(4 * self.grace_s, exit=False, file=sys.__stderr__)
+            except (AttributeError, OSError, ValueError):  # no stderr with a file descriptor
+                pass
         self.requested = True
         self.signum = signum
 
@@ -230,6 +238,7 @@ class GracefulExit:
         self._previous = {}
         if not self.requested:
             return
+        faulthandler.cancel_dump_traceback_later()  # the loop got here: no hang to report
         # the checkpoint is written: what is left is the process's exit, which a dead worker
         # can block for good past the loop's watchdog (see _watch_exit)
         watch = threading.Thread(target=self._watch_exit, daemon=True)

@@ -1854,3 +1854,34 @@ def test_only_the_logged_update_computes_the_diagnostics(algo, compiled, tmp_pat
         assert with_diagnostics == len(calls)
     else:  # one update per logged row (learning starts before the first log point)
         assert with_diagnostics == len(steps) < len(calls) / 3
+
+
+def test_a_run_hung_after_a_signal_dumps_every_threads_traceback():
+    """Should even the watchdog not get to run after a caught signal, every thread's traceback
+    goes to stderr four grace periods later (faulthandler, from C), so that a hang says where
+    it is; a run that gets to :meth:`GracefulExit.finish` cancels it. In a child process: the
+    main thread sleeps past the dump, then finishes; another child finishes at once."""
+    script = textwrap.dedent("""
+        import os, signal, sys, time
+        from recipes.checkpointing import GracefulExit
+
+        flag = GracefulExit()
+        flag.grace_s = 0.2
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(float(sys.argv[1]))  # hung here, as far as the watchdog can tell
+        try:
+            flag.finish()
+        except SystemExit:
+            pass
+        time.sleep(1.2)  # past the dump's deadline: a cancelled one stays silent
+        print("done", flush=True)
+    """)
+    hung, quick = (
+        subprocess.run([PYTHON, "-c", script, wait], cwd=ROOT, env=ENV, capture_output=True,
+                       text=True, timeout=100)
+        for wait in ("1.5", "0")
+    )
+    assert hung.stdout.strip().endswith("done") and quick.stdout.strip().endswith("done")
+    assert "Thread" in hung.stderr and "time.sleep" not in quick.stderr
+    assert "in <module>" in hung.stderr  # the main thread's frame, where it hung
+    assert "Thread" not in quick.stderr
