@@ -688,15 +688,20 @@ def test_a_signal_to_the_whole_process_group_still_checkpoints_and_exits_cleanly
         "logger.eval_episodes=1",
         "network.hidden=[32]",
     ]
+    # PYTHONFAULTHANDLER: a SIGABRT makes the run dump every thread's traceback from C, even
+    # where its Python signal handler never ran
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=ENV, cwd=ROOT, start_new_session=True)
+                            env={**ENV, "PYTHONFAULTHANDLER": "1"}, cwd=ROOT,
+                            start_new_session=True)
     _wait_for_checkpoint(tmp_path, proc, 400, timeout=600)
     os.killpg(proc.pid, signal.SIGTERM)
     try:
         output = proc.communicate(timeout=300)[0]
-    except subprocess.TimeoutExpired:  # report what it printed (a hang once gave nothing)
+    except subprocess.TimeoutExpired:  # report what it printed and where it hangs
+        os.kill(proc.pid, signal.SIGABRT)
+        time.sleep(5)
         os.killpg(proc.pid, signal.SIGKILL)
-        pytest.fail(f"no exit 300 s after SIGTERM; its output:\n{proc.communicate()[0][-3000:]}")
+        pytest.fail(f"no exit 300 s after SIGTERM; its output:\n{proc.communicate()[0][-6000:]}")
     assert proc.returncode == 0, output[-3000:]
     saved = int((tmp_path / "checkpoints" / "latest").read_text().strip().split("_")[1])
     assert f"SIGTERM: checkpoint written at {saved} frames" in output
