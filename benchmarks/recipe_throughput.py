@@ -39,7 +39,6 @@ from torchrl.collectors import Collector, MultiSyncCollector  # noqa: E402
 from torchrl.data import TensorDictReplayBuffer  # noqa: E402
 
 from recipes import dqn, sac, td3  # noqa: E402
-from recipes.compiling import traced  # noqa: E402
 from recipes.config import LOSSES, check_config, resolve_device, seed_everything  # noqa: E402
 from recipes.environments import make_env  # noqa: E402
 from recipes.loop import (  # noqa: E402
@@ -48,9 +47,9 @@ from recipes.loop import (  # noqa: E402
     learn,
     make_collector,
     make_reward_scaling,
+    switches_diagnostics,
 )
 from recipes.replay import make_replay_buffer  # noqa: E402
-from torchrl_ahl.objectives import DiagnosticsSwitch  # noqa: E402
 from torchrl_ahl.rewards import SimbaV2RewardScaling  # noqa: E402
 
 BUILDERS = {"dqn": dqn.build, "sac": sac.build, "td3": td3.build}
@@ -154,7 +153,7 @@ def build_pipeline(
             if mode == "cudagraphs"
             else 0
         ),
-        diagnostics=None if traced(cfg) or not isinstance(agent.loss, DiagnosticsSwitch) else False,
+        diagnostics=False if switches_diagnostics(cfg, agent) else None,
     )
 
 

@@ -428,7 +428,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(
         f"{'algo':5} {'bins':>4} {'method':16} {'ms':>9}   {'/mse [IQR]':21}"
-        f"   {'/hl_gauss [IQR] (-nodiag: /hl_gauss-nodiag)'}"
+        "   /hl_gauss [IQR] (-nodiag: /hl_gauss-nodiag)"
     )
     for name in args.algos:
         bins = args.dqn_bins if name == "dqn" else args.bins

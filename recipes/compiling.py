@@ -75,13 +75,13 @@ def accelerate(step: Step, cfg: DictConfig) -> Step:
     new step for inductor's CUDA-graph trees (``torch.compiler.cudagraph_mark_step_begin``), so
     an output of the previous call is never overwritten while the loop still reads it.
     """
+    if not traced(cfg):
+        return step
     fn: Step = step
     if cfg.compile.enabled:
         fn = compile_with_warmup(step, mode=compile_mode(cfg), warmup=1)
     if cfg.compile.get("cudagraphs", False):
         fn = CudaGraphModule(fn, warmup=int(cfg.compile.warmup))
-    if fn is step:
-        return step
 
     def accelerated(sample: TensorDictBase) -> TensorDictBase:
         torch.compiler.cudagraph_mark_step_begin()

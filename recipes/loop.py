@@ -137,6 +137,13 @@ class UpdateSchedule:
         return n
 
 
+def switches_diagnostics(cfg: DictConfig, agent: Agent) -> bool:
+    """Whether :func:`learn` may turn the loss's diagnostics on and off between updates: the
+    loss has the switch (``log_diagnostics``) and the step is eager (a compiled step would
+    retrace, a captured one replays what it captured)."""
+    return isinstance(agent.loss, DiagnosticsSwitch) and not traced(cfg)
+
+
 def learn(
     agent: Agent,
     buffer: TensorDictReplayBuffer,
@@ -386,7 +393,7 @@ def _loop(
     # updates once the run learns; with 0 there is no loss output to log), so only that update
     # computes the diagnostics; a compiled or captured step keeps them on (it would retrace, or
     # replay what it captured)
-    switch = isinstance(agent.loss, DiagnosticsSwitch) and not traced(cfg)
+    switch = switches_diagnostics(cfg, agent)
     loss_td = None
     for batch in _batches(collector, exit_flag):
         if reward_scaling is not None:

@@ -53,9 +53,9 @@ ENCODINGS = ("hl_gauss", "two_hot")
 _MIN_HALF_WIDTH = 1e-3
 
 
-def _constant(x: Tensor) -> Tensor:
+def _graphless(x: Tensor) -> Tensor:
     """``x`` detached, without an operator call when it carries no graph (the intervals'
-    buffers: every decode and encoding reads them)."""
+    buffers: every encoding reads them)."""
     return x.detach() if x.requires_grad else x
 
 
@@ -279,7 +279,7 @@ class Support(nn.Module):
     def encode(self, target: Tensor) -> Tensor:
         """Target probabilities, shape ``target.shape + (num_bins,)``."""
         lower, upper = self._bounds()
-        return self._probs(self._to_space(target), _constant(lower), _constant(upper))
+        return self._probs(self._to_space(target), _graphless(lower), _graphless(upper))
 
     def decode(self, logits: Tensor) -> Tensor:
         """Expected value of ``softmax(logits)`` over the centres, shape ``logits.shape[:-1]``,
@@ -298,7 +298,7 @@ class Support(nn.Module):
     def projection_error(self, target: Tensor) -> Tensor:
         """``E_p[z] - y`` for each target: the error the encoding itself makes."""
         lower, upper = self._bounds()
-        return self._projection_error(target, _constant(lower), _constant(upper))
+        return self._projection_error(target, _graphless(lower), _graphless(upper))
 
     def truncated_mass(self, target: Tensor) -> Tensor:
         """``1 - Z``: the part of each target's Gaussian outside the support.
@@ -307,7 +307,7 @@ class Support(nn.Module):
         centres' range (they are clipped) and 0 inside.
         """
         lower, upper = self._bounds()
-        return self._truncated_mass(self._to_space(target), _constant(lower), _constant(upper))
+        return self._truncated_mass(self._to_space(target), _graphless(lower), _graphless(upper))
 
     def _truncated_mass(self, y: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
         if self.encoding == "hl_gauss":  # 1 / (sqrt(2) sigma) of equal bins
