@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import pytest
@@ -215,6 +216,84 @@ def test_an_interval_below_the_width_floor_is_widened_by_the_update_on_every_pat
             support.update(torch.zeros(8))
         ends.append((support.lower.item(), support.upper.item()))
     assert ends[0] == ends[1] == pytest.approx((-1e-3, 1e-3))
+
+
+@contextlib.contextmanager
+def _dense(monkeypatch):
+    """A context in which the supports take their dense (GPU, ``torch.compile``) path."""
+    with monkeypatch.context() as m:
+        m.setattr(torch.compiler, "is_compiling", lambda: True)
+        yield
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},
+        {"targets": "outside"},
+        {"track_centre": True, "centre_momentum": 0.3},
+        {"encoding": "two_hot"},
+        {"lr": 0.5},  # steps of up to exp(0.5): the clip, not the reach, decides
+    ],
+    ids=["all", "outside", "track_centre", "two_hot", "clipped"],
+)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_eager_cpu_step_is_the_dense_step_in_float64_scalars(monkeypatch, kwargs, dtype):
+    """AdaptiveSupport's eager CPU update computes the interval's scalars in Python floats
+    (float64) and the dense path (GPUs, torch.compile) in tensors of the interval's dtype:
+    started from the same interval, each update of a stream that grows, covers and then
+    overshoots its targets gives the same interval to the rounding of the dtype (a relative
+    2 eps: the dense path rounds the centre, the half-width, the step and each end), and the
+    same counts, on skipped (covered) and full steps alike. (Rounding is relative to the
+    larger end: ``c - xi`` near 0 carries the rounding of ``c`` and ``xi``.)"""
+    host = AdaptiveSupport(-1.0, 1.0, 51, **kwargs).to(dtype)
+    dense = AdaptiveSupport(-1.0, 1.0, 51, **kwargs).to(dtype)
+    gen = torch.Generator().manual_seed(1)
+    eps = torch.finfo(dtype).eps
+    for i in range(120):
+        # far outside (full steps), then well inside (on the CPU, skipped where provably quiet)
+        scale, shift = (40.0, 3.0) if i < 60 else (0.3, 0.0)
+        y = (torch.randn(256, generator=gen, dtype=torch.float64) * scale + shift).to(dtype)
+        dense.load_state_dict(host.state_dict())
+        host.update(y)
+        with _dense(monkeypatch):
+            dense.update(y)
+        ends = [host.lower.item(), host.upper.item(), dense.lower.item(), dense.upper.item()]
+        scale = max(map(abs, ends))  # an end near 0 inherits the rounding of the larger one
+        assert abs(ends[0] - ends[2]) <= 2 * eps * scale, (i, ends)
+        assert abs(ends[1] - ends[3]) <= 2 * eps * scale, (i, ends)
+        assert host.num_updates.item() == dense.num_updates.item() == i + 1
+        assert host.num_skipped_updates.item() == dense.num_skipped_updates.item() == 0
+    assert host.half_width.item() > 1.5  # it did grow
+
+
+@pytest.mark.parametrize(
+    ("y", "ends", "lr", "expected"),
+    [
+        ([1.0, float("nan")], (-1.0, 1.0), 0.01, (-1.0, 1.0, 0, 1)),  # non-finite: skipped
+        ([3e38, -3e38], (-2e38, 2e38), 1.0, (-2e38, 2e38, 0, 1)),  # e * 2e38 overflows
+        ([0.0, 0.0], (-1e-5, 1e-5), 0.01, (-1e-3, 1e-3, 1, 0)),  # widened to the floor
+    ],
+    ids=["nan", "overflow", "floor"],
+)
+def test_the_eager_cpu_step_refuses_what_the_dense_step_refuses(
+    monkeypatch, y, ends, lr, expected
+):
+    """The refusals of the eager CPU update are the dense path's: a batch holding a NaN is
+    skipped and counted, an interval that overflows the dtype is refused and counted, and one
+    narrower than the floors is widened to them: (lower, upper, num_updates,
+    num_skipped_updates) by hand, on both paths."""
+    for dense in (False, True):
+        support = AdaptiveSupport(*ends, 51, lr=lr)
+        with _dense(monkeypatch) if dense else contextlib.nullcontext():
+            support.update(torch.tensor(y))
+        got = (
+            support.lower.item(),
+            support.upper.item(),
+            support.num_updates.item(),
+            support.num_skipped_updates.item(),
+        )
+        assert got == pytest.approx(expected, rel=1e-6), dense
 
 
 def test_adaptive_step_descends_the_projection_error():

@@ -59,6 +59,14 @@ def _graphless(x: Tensor) -> Tensor:
     return x.detach() if x.requires_grad else x
 
 
+def _on_host(x: Tensor) -> bool:
+    """Whether work on ``x`` runs eagerly on the CPU: there reading a scalar back costs no
+    device sync, and Python arithmetic on a few scalars is cheaper than the operator calls it
+    replaces (each about 4 us on a CPU, whatever the size). Not under ``torch.compile``, whose
+    graphs must not branch on data."""
+    return x.device.type == "cpu" and not torch.compiler.is_compiling()
+
+
 def _check_finite(name: str, value: float) -> float:
     if not isinstance(value, (int, float)) or isinstance(value, bool):
         raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
@@ -380,22 +388,26 @@ class Support(nn.Module):
             if target.numel() == 0:
                 return
         with torch.no_grad():
-            target = target.detach()
+            target = _graphless(target)
             finite = F._all_finite(target)
-            if not self.uses_rewards:
-                reward = None
-            elif reward is not None:
-                reward = reward.detach()
-                finite = finite & F._all_finite(reward)
-                reward = torch.nan_to_num(reward, nan=0.0, posinf=0.0, neginf=0.0)
-            if not self.uses_logits:
-                logits = None
-            elif logits is not None:
-                logits = logits.detach()
-                finite = finite & F._all_finite(logits)
-                logits = torch.nan_to_num(logits, nan=0.0, posinf=0.0, neginf=0.0)
-            target = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0)
-            self.num_skipped_updates.add_(~finite)
+            reward = _graphless(reward) if self.uses_rewards and reward is not None else None
+            logits = _graphless(logits) if self.uses_logits and logits is not None else None
+            for extra in (reward, logits):
+                if extra is not None:
+                    finite = finite & F._all_finite(extra)
+            if _on_host(target):
+                # a host sync costs nothing here: a batch holding a non-finite value is skipped
+                # outright (the strategies would mask every state change with it)
+                if not finite:
+                    self.num_skipped_updates.add_(1)
+                    return
+            else:  # no sync: computed on finite stand-ins, every state change masked
+                target = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0)
+                if reward is not None:
+                    reward = torch.nan_to_num(reward, nan=0.0, posinf=0.0, neginf=0.0)
+                if logits is not None:
+                    logits = torch.nan_to_num(logits, nan=0.0, posinf=0.0, neginf=0.0)
+                self.num_skipped_updates.add_(~finite)
             # computed in at least the interval's dtype: a 0-dim interval does not promote the
             # targets (float32 targets would move a float64 support in float32 arithmetic)
             wide = self._bounds()[0].dtype
@@ -505,6 +517,28 @@ class IntervalSupport(Support):
         self.num_skipped_updates.add_(accept > fits)  # accept and not fits, in one op
         self.lower.copy_(torch.where(take, lower, self.lower))
         self.upper.copy_(torch.where(take, upper, self.upper))
+        return fits
+
+    def _set_centred_on_host(self, centre: float, half: float) -> bool:
+        """:meth:`_set_centred` of an accepted update on the eager CPU path (``_on_host``), in
+        Python floats: the same floors and the same refusal of an interval that does not fit the
+        dtype, in float64 arithmetic rounded once into the interval's dtype (one ``fill_`` per
+        end instead of 16 operator calls; re-centring ``lower`` and ``upper`` moves neither, as
+        float32 arithmetic can by an ulp). Not for ``symlog`` supports, whose ends must also
+        decode to finite values in the dtype: those take :meth:`_set_centred`. Returns whether
+        the interval fits, counting a refused one in ``num_skipped_updates``."""
+        dtype = self.lower.dtype
+        info = torch.finfo(dtype)
+        # max() keeps a NaN half-width in first place: refused below, as _set_centred does
+        half = max(half, _MIN_HALF_WIDTH, 4.0 * self.num_bins * info.eps * abs(centre))
+        lower, upper = centre - half, centre + half
+        # an end beyond the dtype's range rounds to infinity (NaN compares False)
+        fits = -info.max <= lower and upper <= info.max and upper - lower <= info.max
+        if fits:
+            self.lower.fill_(lower)
+            self.upper.fill_(upper)
+        else:
+            self.num_skipped_updates.add_(1)
         return fits
 
     def extra_repr(self) -> str:
@@ -622,7 +656,10 @@ class AdaptiveSupport(IntervalSupport):
       resolution, and the eager CPU update skips it (three host syncs, free on a CPU; GPUs and
       ``torch.compile`` take the step, which rounds to the same half-width, and re-centre the
       interval, which can move its ends by an ulp). Not an interval narrower than the floors
-      every update keeps (a half-width of 1e-3): the full update widens it.
+      every update keeps (a half-width of 1e-3): the full update widens it. The eager CPU
+      update also takes its full step's scalar arithmetic (the clipped step, the floors, the
+      re-centring) in Python floats, 21 fewer operator calls than the tensors GPUs and
+      ``torch.compile`` use: the same interval to the dtype's rounding.
 
     :class:`TwoSidedAdaptiveSupport` is this package's answer to the first three.
 
@@ -782,7 +819,7 @@ class AdaptiveSupport(IntervalSupport):
         outside = None
         if self.targets == "outside":
             outside = t.abs() > outer
-            if t.device.type == "cpu" and not torch.compiler.is_compiling():
+            if _on_host(t):
                 t, outside = t[outside], None
         if self.encoding == "hl_gauss":
             k = m / (2.0 * math.sqrt(2.0) * self.sigma_ratio)
@@ -826,35 +863,50 @@ class AdaptiveSupport(IntervalSupport):
         step_bound = torch.finfo(dtype).eps / 8.0 / self.lr
         return quiet_reach(self.num_bins, self.sigma_ratio, step_bound)
 
-    def _is_quiet(self, t: Tensor, centre: Tensor, half: Tensor) -> bool:
-        """Whether the update may leave the interval as it is: the half-width is above the
-        floors :meth:`_set_centred` would raise it to, and the batch is empty (a gradient of
-        exactly 0) or every target ``t = (y - c) / xi`` (as :meth:`_grad_of` reads them) lies
-        within :meth:`_quiet_reach`. Syncs with the host."""
-        if t.numel() > 0:
-            reach = self._quiet_reach(half.dtype)
-            if not reach > 0.0:
-                return False
-            low, high = torch.aminmax(t)
-            if not -reach <= low.item() <= high.item() <= reach:
-                return False
-        return half.item() > max(_MIN_HALF_WIDTH, self._resolvable_half_width(centre).item())
+    def _update_on_host(self, target: Tensor, accept: bool) -> None:
+        """:meth:`_update` on the eager CPU path (``_on_host``, not ``symlog``): the interval's
+        scalars in Python floats (float64), the gradient on the targets as on every path.
+
+        A batch leaves the interval bitwise where it is, without computing the gradient, when
+        the half-width is above the floors :meth:`_set_centred` would raise it to and the batch
+        is empty (a gradient of exactly 0) or, with a fixed centre, every target
+        ``t = (y - c) / xi`` lies within :meth:`_quiet_reach` (the exact step is then below an
+        eighth of the dtype's resolution, and so rounds to no change at all)."""
+        if not accept:
+            return
+        lower, upper = self.lower.item(), self.upper.item()
+        # exact in float64 for float32 ends, so that a step of 0 gives the same ends back
+        centre, half = 0.5 * (lower + upper), 0.5 * (upper - lower)
+        t = ((target - centre) / half).reshape(-1)
+        resolvable = 4.0 * self.num_bins * torch.finfo(self.lower.dtype).eps * abs(centre)
+        if not self.track_centre and half > max(_MIN_HALF_WIDTH, resolvable):
+            if t.numel() == 0:
+                self.num_updates.add_(1)
+                return
+            reach = self._quiet_reach(self.lower.dtype)
+            if reach > 0.0:
+                low, high = torch.aminmax(t)
+                if -reach <= low.item() and high.item() <= reach:
+                    self.num_updates.add_(1)
+                    return
+        grad = self._grad_of(t).item()
+        # -lr times the clamped gradient: the step of log xi, a relative step of xi (a NaN
+        # gradient stays NaN through min and max, and _set_centred_on_host refuses it)
+        step = -self.lr * min(max(grad, -self.max_grad), self.max_grad)
+        if self.track_centre:  # after the step, which is taken about the current centre
+            centre += self.centre_momentum * (target.mean().item() - centre)
+        if self._set_centred_on_host(centre, half * math.exp(step)):
+            self.num_updates.add_(1)
 
     def _update(
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
         with torch.no_grad():
+            if _on_host(target) and not self.symlog:
+                self._update_on_host(target, bool(accept))
+                return
             centre, half = self.centre, self.half_width
             t = ((target - centre) / half).reshape(-1)
-            if (
-                not self.track_centre
-                and target.device.type == "cpu"
-                and not torch.compiler.is_compiling()
-            ):
-                # eager CPU shortcut (a host sync is free there)
-                if self._is_quiet(t, centre, half):
-                    self.num_updates.add_(accept)
-                    return
             grad = self._grad_of(t)
             # -lr times the clamped gradient: the step of log xi, a relative step of xi
             # clamped: finite unless NaN, and a NaN half-width is refused (and counted) by
