@@ -267,6 +267,96 @@ def test_the_eager_cpu_step_is_the_dense_step_in_float64_scalars(monkeypatch, kw
     assert host.half_width.item() > 1.5  # it did grow
 
 
+def _phases(*phases):
+    """Uniform batches of 256: ``(updates, low, high)`` per phase."""
+    gen = torch.Generator().manual_seed(2)
+    for updates, low, high in phases:
+        for _ in range(updates):
+            yield low + (high - low) * torch.rand(256, generator=gen, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("initial", ["interval", "first_batch"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_eager_cpu_two_sided_controller_is_the_tensor_controller(monkeypatch, initial, dtype):
+    """TwoSidedAdaptiveSupport's eager CPU update runs its controller on Python floats, the
+    dense path (GPUs, torch.compile) on 2-element tensors: from the same state, each update
+    takes the same decisions (every integer and boolean buffer equal) and gives the same
+    interval and extremes to the dtype's rounding (``_assert_same_state``), through growths,
+    calm windows, shrinks, a growth at one end while the other shrinks, and a growth soon after
+    a shrink (patience doubled)."""
+    kwargs = {"patience": 5, "shrink_rate": 0.2, "initial": initial}
+    host = TwoSidedAdaptiveSupport(-1.0, 1.0, 51, **kwargs).to(dtype)
+    dense = TwoSidedAdaptiveSupport(-1.0, 1.0, 51, **kwargs).to(dtype)
+    stream = _phases((30, -500.0, 300.0), (40, -5.0, 5.0), (20, -400.0, 3.0), (8, -5.0, 5.0),
+                     (10, -600.0, 600.0), (40, 2.0, 9.0))
+    events = {"alone": 0, "backoff": 0}
+    for i, y in enumerate(stream):
+        y = y.to(dtype)
+        dense.load_state_dict(host.state_dict())
+        before = {k: v.clone() for k, v in host.state_dict().items()}
+        host.update(y)
+        with _dense(monkeypatch):
+            dense.update(y)
+        _assert_same_state(host, dense, i)
+        grew = host.num_grow_steps - before["num_grow_steps"]
+        shrank = host.num_shrink_steps - before["num_shrink_steps"]
+        events["alone"] += bool((grew & shrank.flip(0)).any())
+        events["backoff"] += bool((host.current_patience > before["current_patience"]).any())
+    assert host.num_grow_steps.min() > 0 and host.num_shrink_steps.min() > 0
+    assert events["alone"] > 0 and events["backoff"] > 0, events
+
+
+def _assert_same_state(host, dense, step):
+    """Every buffer of two supports equal: integers and booleans exactly, floats to the
+    rounding of the tensor path (about 14 roundings of eps / 2 from the extremes to an end, at
+    most the interval's size: 8 eps; a sum such as shrink_distance at its own size)."""
+    eps = torch.finfo(host.lower.dtype).eps
+    scale = max(abs(host.lower.item()), abs(host.upper.item()), 1.0)
+    for name, a in host.state_dict().items():
+        b = dense.state_dict()[name]
+        if a.is_floating_point():
+            tol = 8 * eps * max(scale, a.abs().max().item())
+            assert torch.allclose(a, b, rtol=0, atol=tol), (step, name, a.tolist(), b.tolist())
+        else:
+            assert torch.equal(a, b), (step, name, a.tolist(), b.tolist())
+
+
+@pytest.mark.parametrize("initial", ["interval", "first_batch"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_eager_cpu_two_sided_controller_takes_the_tensor_decisions_at_every_threshold(
+    monkeypatch, initial, dtype
+):
+    """The eager CPU controller against the tensor one on batches whose extreme targets are
+    placed, at each update, a random number of the current bins from each end: around the
+    growth trigger (1/2 bin), the resting place (margin + 1/4) and the shrink trigger
+    (shrink_gap), and now and then far outside, in stretches of mixed and of mostly calm
+    batches; with a patience of 3, full calm windows end in shrinks or start anew (stale) often,
+    and shrinks run on to their end. Same decisions and state from the same state."""
+    support = {"patience": 3, "shrink_rate": 0.3, "initial": initial}
+    host = TwoSidedAdaptiveSupport(-1.0, 1.0, 51, **support).to(dtype)
+    dense = TwoSidedAdaptiveSupport(-1.0, 1.0, 51, **support).to(dtype)
+    gen = torch.Generator().manual_seed(3)
+    for step in range(600):
+        low, high = host.lower.item(), host.upper.item()
+        width = (high - low) / 51
+        # in stretches of 25 updates: gaps anywhere in [-1, 4] bins (5% far outside), or
+        # mostly calm ([2, 5] bins: shrinks run on to their end)
+        near = (-1.0, 5.0) if step // 25 % 2 == 0 else (2.0, 3.0)
+        far = torch.rand(2, generator=gen) < 0.05
+        spread = near[0] + near[1] * torch.rand(2, generator=gen)
+        gaps = torch.where(far, -100 * torch.rand(2, generator=gen), spread).tolist()
+        t_min, t_max = low + gaps[0] * width, high - gaps[1] * width
+        y = t_min + (t_max - t_min) * torch.rand(256, generator=gen, dtype=torch.float64)
+        y[0], y[1] = t_min, t_max
+        y = y.to(dtype)
+        dense.load_state_dict(host.state_dict())
+        host.update(y)
+        with _dense(monkeypatch):
+            dense.update(y)
+        _assert_same_state(host, dense, step)
+    assert host.num_grow_steps.min() > 0 and host.num_shrink_steps.min() > 0
+
+
 @pytest.mark.parametrize(
     ("y", "ends", "lr", "expected"),
     [

@@ -59,6 +59,20 @@ def _graphless(x: Tensor) -> Tensor:
     return x.detach() if x.requires_grad else x
 
 
+def _lerp(start: float, end: float, weight: float) -> float:
+    """``torch.lerp`` on Python floats, by its formula: exactly ``start`` at weight 0 and
+    ``end`` at weight 1."""
+    if abs(weight) < 0.5:
+        return start + weight * (end - start)
+    return end - (end - start) * (1.0 - weight)
+
+
+def _store(buffer: Tensor, values: list) -> None:
+    """Write the Python ``values`` into the small CPU ``buffer`` (one copy, none if equal)."""
+    if buffer.tolist() != values:
+        buffer.copy_(torch.tensor(values, dtype=buffer.dtype))
+
+
 def _on_host(x: Tensor) -> bool:
     """Whether work on ``x`` runs eagerly on the CPU: there reading a scalar back costs no
     device sync, and Python arithmetic on a few scalars is cheaper than the operator calls it
@@ -1180,7 +1194,8 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
     with the interval itself (see :class:`AdaptiveSupport`).
 
     Every step is a ``torch.where`` on the device: no host sync, no Python branch on a tensor,
-    ``torch.compile(fullgraph=True)``-able. Counters ``num_grow_steps`` and
+    ``torch.compile(fullgraph=True)``-able. Eagerly on the CPU, where a host sync is free, the
+    same controller runs on Python floats instead (17 operator calls an update, not 121). Counters ``num_grow_steps`` and
     ``num_shrink_steps`` (``[lower, upper]``) and ``shrink_distance`` (the total distance each
     end moved back) record the dynamics.
 
@@ -1270,6 +1285,10 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
         with torch.no_grad():
+            if _on_host(target) and not self.symlog:
+                if accept:
+                    self._update_on_host(target)
+                return
             dtype = self.lower.dtype
             m = self.num_bins
             lower, upper = self.lower, self.upper
@@ -1313,8 +1332,11 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
             span = anchor.sum()  # = upper anchor - lower anchor, since index 0 is mirrored
             new_width = span / (m - self.margin * moving.to(dtype).sum())
             rest = anchor + self.margin * new_width
-            rate = torch.where(grow, self.grow_rate, torch.where(shrink, self.shrink_rate, 0.0))
-            new_ends = torch.lerp(ends, rest.to(dtype), rate.to(dtype))
+            # in the interval's dtype (a where of two Python floats is float32: a float64
+            # support shrank at 0.2000000030 for shrink_rate=0.2)
+            still = torch.zeros_like(ends)
+            rate = torch.where(grow, self.grow_rate, torch.where(shrink, self.shrink_rate, still))
+            new_ends = torch.lerp(ends, rest.to(dtype), rate)
             # an end that grows while the other shrinks rests against where the other end
             # actually goes: it covers only shrink_rate of its way this update, so the joint
             # solve (both at rest) would leave the bins wider than it assumed and the extreme
@@ -1323,9 +1345,7 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
             # (the joint solve's own answer, up to rounding, when the other end stays put)
             alone = grow & shrink.flip(0)
             solo = (m * anchor + self.margin * new_ends.flip(0)) / (m - self.margin)
-            new_ends = torch.where(
-                alone, torch.lerp(ends, solo.to(dtype), rate.to(dtype)), new_ends
-            )
+            new_ends = torch.where(alone, torch.lerp(ends, solo.to(dtype), rate), new_ends)
             # a growth only moves outwards, a shrink only inwards
             new_ends = torch.where(grow, torch.maximum(new_ends, ends), new_ends)
             new_ends = torch.where(shrink, torch.minimum(new_ends, ends), new_ends)
@@ -1360,6 +1380,83 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
             self.num_shrink_steps.add_(shrink & accept)
             self.shrink_distance.add_(torch.where(accept, shrunk, torch.zeros_like(shrunk)))
             self.num_updates.add_(accept)
+
+    def _update_on_host(self, target: Tensor) -> None:
+        """:meth:`_update` of an accepted batch on the eager CPU path (``_on_host``, not
+        ``symlog``): the same controller, step for step, on the interval's and the controller's
+        scalars in Python floats (float64; the tensor path's 121 operator calls on 2-element
+        tensors become about a dozen). ``tests/test_supports.py`` checks it against the tensor
+        path update by update."""
+        m, margin = self.num_bins, self.margin
+        low, high = self.lower.item(), self.upper.item()
+        width = (high - low) / m
+        ends = (-low, high)  # distances outwards: index 0 is the lower end, mirrored
+        t_min, t_max = torch.aminmax(target)
+        extreme = (-t_min.item(), t_max.item())
+        old_streak, old_extreme = self.calm_streak.tolist(), self.calm_extreme.tolist()
+        old_patience, old_since = self.current_patience.tolist(), self.since_shrink.tolist()
+        old_shrinking = self.shrinking.tolist()
+        grow, shrink, streak, seen, patience, since, anchor = ([], [], [], [], [], [], [])
+        for i in (0, 1):
+            gap = (ends[i] - extreme[i]) / width  # bins between the extreme target and the edge
+            calm = gap > self.shrink_gap
+            grow.append(gap < 0.5)
+            run = old_streak[i] + 1 if calm else 0
+            tracking = (calm and old_streak[i] > 0) or old_shrinking[i]
+            seen.append(max(old_extreme[i], extreme[i]) if tracking else extreme[i])
+            gap_seen = (ends[i] - seen[i]) / width
+            full = calm and run >= old_patience[i]
+            start = full and gap_seen > self.shrink_gap
+            shrink.append((start or old_shrinking[i]) and gap_seen > margin + 0.25)
+            streak.append(0 if full and not shrink[i] else run)  # a stale window starts anew
+            regret = grow[i] and old_since[i] < old_patience[i]
+            ceiling = self.patience * 2**self.max_backoff
+            patience.append(min(2 * old_patience[i], ceiling) if regret else old_patience[i])
+            since.append(0 if shrink[i] else old_since[i] + 1)
+            anchor.append(extreme[i] if grow[i] else seen[i] if shrink[i] else ends[i])
+        moving = sum(g or s for g, s in zip(grow, shrink, strict=True))
+        new_width = (anchor[0] + anchor[1]) / (m - margin * moving)
+        rate = [
+            self.grow_rate if g else self.shrink_rate if s else 0.0
+            for g, s in zip(grow, shrink, strict=True)
+        ]
+        new_ends = [_lerp(ends[i], anchor[i] + margin * new_width, rate[i]) for i in (0, 1)]
+        for i in (0, 1):
+            if grow[i] and shrink[1 - i]:  # rests against where the other end actually goes
+                solo = (m * anchor[i] + margin * new_ends[1 - i]) / (m - margin)
+                new_ends[i] = _lerp(ends[i], solo, rate[i])
+        for i in (0, 1):  # a growth only moves outwards, a shrink only inwards
+            if grow[i]:
+                new_ends[i] = max(new_ends[i], ends[i])
+            if shrink[i]:
+                new_ends[i] = min(new_ends[i], ends[i])
+        if self.initial == "first_batch" and self.num_updates.item() == 0:
+            spread = extreme[0] + extreme[1]  # max - min
+            eps = torch.finfo(self.lower.dtype).eps
+            resolvable = spread > m * math.sqrt(eps) * max(abs(extreme[0]), abs(extreme[1]))
+            half = 0.5 * (spread * m / (m - 2.0 * margin) if resolvable else ends[0] + ends[1])
+            middle = 0.5 * (extreme[1] - extreme[0])
+            new_ends = [half - middle, middle + half]
+            grow, shrink, streak = [False, False], [False, False], [0, 0]
+            since, patience = [s + 1 for s in old_since], old_patience
+        lower, upper = -new_ends[0], new_ends[1]
+        if not self._set_centred_on_host(_lerp(lower, upper, 0.5), 0.5 * (upper - lower)):
+            return
+        shrunk = [ends[i] - new_ends[i] if shrink[i] else 0.0 for i in (0, 1)]
+        _store(self.calm_streak, streak)
+        _store(self.current_patience, patience)
+        _store(self.shrinking, shrink)
+        _store(self.since_shrink, since)
+        _store(self.calm_extreme, seen)
+        if any(grow):
+            counts = self.num_grow_steps.tolist()
+            _store(self.num_grow_steps, [n + g for n, g in zip(counts, grow, strict=True)])
+        if any(shrink):
+            counts = self.num_shrink_steps.tolist()
+            _store(self.num_shrink_steps, [n + s for n, s in zip(counts, shrink, strict=True)])
+            distance = self.shrink_distance.tolist()
+            _store(self.shrink_distance, [d + x for d, x in zip(distance, shrunk, strict=True)])
+        self.num_updates.add_(1)
 
     def extra_repr(self) -> str:
         return (
