@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from statistics import NormalDist
 
 import pytest
 import torch
@@ -218,6 +219,16 @@ def test_an_interval_below_the_width_floor_is_widened_by_the_update_on_every_pat
     assert ends[0] == ends[1] == pytest.approx((-1e-3, 1e-3))
 
 
+def _ends_and_counts(support) -> tuple:
+    """``(lower, upper, num_updates, num_skipped_updates)`` as Python numbers."""
+    return (
+        support.lower.item(),
+        support.upper.item(),
+        support.num_updates.item(),
+        support.num_skipped_updates.item(),
+    )
+
+
 @contextlib.contextmanager
 def _dense(monkeypatch):
     """A context in which the supports take their dense (GPU, ``torch.compile``) path."""
@@ -234,8 +245,9 @@ def _dense(monkeypatch):
         {"track_centre": True, "centre_momentum": 0.3},
         {"encoding": "two_hot"},
         {"lr": 0.5},  # steps of up to exp(0.5): the clip, not the reach, decides
+        {"symlog": True},  # set through _set_centred, which checks the ends decode
     ],
-    ids=["all", "outside", "track_centre", "two_hot", "clipped"],
+    ids=["all", "outside", "track_centre", "two_hot", "clipped", "symlog"],
 )
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_the_eager_cpu_step_is_the_dense_step_in_float64_scalars(monkeypatch, kwargs, dtype):
@@ -265,6 +277,56 @@ def test_the_eager_cpu_step_is_the_dense_step_in_float64_scalars(monkeypatch, kw
         assert host.num_updates.item() == dense.num_updates.item() == i + 1
         assert host.num_skipped_updates.item() == dense.num_skipped_updates.item() == 0
     assert host.half_width.item() > 1.5  # it did grow
+
+
+PLACED = 1e37 * 51 / (51 - 2 * 0.75 * NormalDist().inv_cdf(0.99))  # margin 1.745 bins each side
+
+
+def test_a_covered_batch_leaves_a_symlog_interval_bitwise_where_it_is():
+    """The quiet shortcut holds for a symlog support too (its targets are compared in symlog
+    space, where the interval lives): 200 covered batches move neither end."""
+    support = AdaptiveSupport(-3.0, 7.1, 51, symlog=True, targets="outside")
+    lower, upper = support.lower.clone(), support.upper.clone()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(200):
+        support.update(torch.rand(256, generator=gen) * 2 + 1)
+    assert torch.equal(support.lower, lower) and torch.equal(support.upper, upper)
+    assert support.num_updates.item() == 200
+
+
+@pytest.mark.parametrize(
+    ("y", "kwargs", "expected"),
+    [
+        # a float64 target beyond float32's range reads as infinite, as in the tensor path
+        ([0.0, 1e39], {"grow_rate": 1e-4}, (-1.0, 1.0, 0, 1)),
+        # placed on targets of +-1e37 (m times that overflows float32: divided first)
+        ([-1e37, 1e37], {"initial": "first_batch"}, (-PLACED, PLACED, 1, 0)),
+    ],
+    ids=["float64_beyond_float32", "near_float32_max"],
+)
+def test_the_two_sided_controller_at_the_edge_of_float32_agrees_on_both_paths(
+    monkeypatch, y, kwargs, expected
+):
+    """Near and beyond float32's range both paths take the same decision: (lower, upper,
+    num_updates, num_skipped_updates), the ends to float32's rounding (placed: the extremes
+    margin = 1.745 bins inside, so the half-width is 1e37 * 51 / (51 - 2 margin))."""
+    for dense in (False, True):
+        support = TwoSidedAdaptiveSupport(-1.0, 1.0, 51, **kwargs)
+        with _dense(monkeypatch) if dense else contextlib.nullcontext():
+            support.update(torch.tensor(y, dtype=torch.float64))
+        got = _ends_and_counts(support)
+        assert got == pytest.approx(expected, rel=1e-4), dense
+        assert torch.isfinite(support.calm_extreme).all(), dense
+
+
+def test_running_stats_in_float64_use_the_exact_momentum():
+    """A float64 RunningStatsSupport averages with momentum 0.1 itself, not its float32
+    rounding (0.10000000149): the mean after two batches is the hand-computed average to
+    float64 rounding."""
+    support = RunningStatsSupport(-10.0, 10.0, 51, k=3.0, momentum=0.1).double()
+    support.update(torch.full((4,), 1.0, dtype=torch.float64))
+    support.update(torch.full((4,), 1001.0, dtype=torch.float64))
+    assert support.target_mean.item() == pytest.approx(1.0 + 0.1 * 1000.0, rel=1e-14, abs=0)
 
 
 def _phases(*phases):
@@ -358,31 +420,30 @@ def test_the_eager_cpu_two_sided_controller_takes_the_tensor_decisions_at_every_
 
 
 @pytest.mark.parametrize(
-    ("y", "ends", "lr", "expected"),
+    ("y", "ends", "kwargs", "expected"),
     [
-        ([1.0, float("nan")], (-1.0, 1.0), 0.01, (-1.0, 1.0, 0, 1)),  # non-finite: skipped
-        ([3e38, -3e38], (-2e38, 2e38), 1.0, (-2e38, 2e38, 0, 1)),  # e * 2e38 overflows
-        ([0.0, 0.0], (-1e-5, 1e-5), 0.01, (-1e-3, 1e-3, 1, 0)),  # widened to the floor
+        ([1.0, float("nan")], (-1.0, 1.0), {}, (-1.0, 1.0, 0, 1)),  # non-finite: skipped
+        ([3e38, -3e38], (-2e38, 2e38), {"lr": 1.0}, (-2e38, 2e38, 0, 1)),  # e * 2e38 overflows
+        # a step of exp(1000): beyond every float (math.exp raises where torch.exp gives inf)
+        ([-1e3, 1e3], (-1.0, 1.0), {"max_grad": 1e5}, (-1.0, 1.0, 0, 1)),
+        ([0.0, 0.0], (-1e-5, 1e-5), {}, (-1e-3, 1e-3, 1, 0)),  # widened to the floor
+        # symlog: ends beyond +-88.72 decode (symexp) to infinity in float32
+        ([1e38, -1e38], (-80.0, 80.0), {"lr": 1.0, "symlog": True}, (-80.0, 80.0, 0, 1)),
     ],
-    ids=["nan", "overflow", "floor"],
+    ids=["nan", "overflow", "exp_overflow", "floor", "symlog_overflow"],
 )
 def test_the_eager_cpu_step_refuses_what_the_dense_step_refuses(
-    monkeypatch, y, ends, lr, expected
+    monkeypatch, y, ends, kwargs, expected
 ):
     """The refusals of the eager CPU update are the dense path's: a batch holding a NaN is
     skipped and counted, an interval that overflows the dtype is refused and counted, and one
     narrower than the floors is widened to them: (lower, upper, num_updates,
     num_skipped_updates) by hand, on both paths."""
     for dense in (False, True):
-        support = AdaptiveSupport(*ends, 51, lr=lr)
+        support = AdaptiveSupport(*ends, 51, **kwargs)
         with _dense(monkeypatch) if dense else contextlib.nullcontext():
             support.update(torch.tensor(y))
-        got = (
-            support.lower.item(),
-            support.upper.item(),
-            support.num_updates.item(),
-            support.num_skipped_updates.item(),
-        )
+        got = _ends_and_counts(support)
         assert got == pytest.approx(expected, rel=1e-6), dense
 
 
@@ -426,6 +487,8 @@ def test_reward_range_support_hand_worked():
     assert (cartpole.v_min.item(), cartpole.v_max.item()) == pytest.approx((0.0, 100.0))
     with pytest.raises(ValueError, match="needs the rewards"):
         cartpole.update(torch.zeros(3))
+    with pytest.raises(ValueError, match="needs the rewards"):  # before any check of the batch
+        cartpole.update(torch.tensor([0.0, float("nan")]))
 
 
 def test_normalised_reward_support_hand_worked():

@@ -17,8 +17,9 @@ Strategies:
   the AHL paper compares against (its methods 1 to 3) and a running-statistics rule.
 
 Non-finite targets (or rewards, where a strategy reads them) never corrupt a support: a batch
-containing one is skipped whole, and counted in the ``num_skipped_updates`` buffer. The check
-is done on the device (``torch.where``), without a host sync.
+containing one is skipped whole, and counted in the ``num_skipped_updates`` buffer. On a GPU
+and under ``torch.compile`` the check is done on the device (``torch.where``), without a host
+sync; eagerly on the CPU, where a sync is free, such a batch is skipped before any work.
 """
 
 from __future__ import annotations
@@ -394,6 +395,8 @@ class Support(nn.Module):
         """
         if not self.training:
             return
+        if self.uses_rewards and reward is None:
+            raise ValueError(f"{type(self).__name__}.update needs the rewards (reward=None given)")
         if mask is not None:
             mask = mask.reshape(target.shape)
             target = target[mask]
@@ -878,8 +881,9 @@ class AdaptiveSupport(IntervalSupport):
         return quiet_reach(self.num_bins, self.sigma_ratio, step_bound)
 
     def _update_on_host(self, target: Tensor, accept: bool) -> None:
-        """:meth:`_update` on the eager CPU path (``_on_host``, not ``symlog``): the interval's
-        scalars in Python floats (float64), the gradient on the targets as on every path.
+        """:meth:`_update` on the eager CPU path (``_on_host``): the interval's scalars in
+        Python floats (float64), the gradient on the targets as on every path; a ``symlog``
+        interval is set by :meth:`_set_centred` (its ends must also decode to finite values).
 
         A batch leaves the interval bitwise where it is, without computing the gradient, when
         the half-width is above the floors :meth:`_set_centred` would raise it to and the batch
@@ -907,16 +911,29 @@ class AdaptiveSupport(IntervalSupport):
         # -lr times the clamped gradient: the step of log xi, a relative step of xi (a NaN
         # gradient stays NaN through min and max, and _set_centred_on_host refuses it)
         step = -self.lr * min(max(grad, -self.max_grad), self.max_grad)
+        try:
+            half *= math.exp(step)
+        except OverflowError:  # lr * max_grad beyond 709.78: refused below, as exp's inf is
+            half = math.inf
         if self.track_centre:  # after the step, which is taken about the current centre
             centre += self.centre_momentum * (target.mean().item() - centre)
-        if self._set_centred_on_host(centre, half * math.exp(step)):
+        if self.symlog:
+            dtype = self.lower.dtype
+            fits = self._set_centred(
+                torch.tensor(centre, dtype=dtype),
+                torch.tensor(half, dtype=dtype),
+                torch.ones((), dtype=torch.bool),
+            ).item()
+        else:
+            fits = self._set_centred_on_host(centre, half)
+        if fits:
             self.num_updates.add_(1)
 
     def _update(
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
         with torch.no_grad():
-            if _on_host(target) and not self.symlog:
+            if _on_host(target):
                 self._update_on_host(target, bool(accept))
                 return
             centre, half = self.centre, self.half_width
@@ -1006,8 +1023,6 @@ class _RewardSupport(IntervalSupport):
     def _update(
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
-        if reward is None:
-            raise ValueError(f"{type(self).__name__}.update needs the rewards (reward=None given)")
         with torch.no_grad():
             self._update_from_rewards(reward, accept)
 
@@ -1122,7 +1137,10 @@ class RunningStatsSupport(IntervalSupport):
             # the moments in the statistics' own dtype (lerp takes one dtype; float64 rewards
             # make float64 targets for a float32 support)
             target = target.to(self.target_mean.dtype)
-            weight = torch.where(self.initialised, self.momentum, 1.0).to(target.dtype)
+            # (a where of two Python floats is float32: a float64 support's momentum 0.01 was
+            # 0.009999999776)
+            one = torch.ones((), dtype=target.dtype, device=target.device)
+            weight = torch.where(self.initialised, self.momentum, one)
             batch_mean = target.mean()
             batch_var = (target - batch_mean).pow(2).mean()
             mean = torch.lerp(self.target_mean, batch_mean, weight)
@@ -1195,9 +1213,9 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
 
     Every step is a ``torch.where`` on the device: no host sync, no Python branch on a tensor,
     ``torch.compile(fullgraph=True)``-able. Eagerly on the CPU, where a host sync is free, the
-    same controller runs on Python floats instead (17 operator calls an update, not 121). Counters ``num_grow_steps`` and
-    ``num_shrink_steps`` (``[lower, upper]``) and ``shrink_distance`` (the total distance each
-    end moved back) record the dynamics.
+    same controller runs on Python floats instead (17 operator calls an update, not 121).
+    Counters ``num_grow_steps`` and ``num_shrink_steps`` (``[lower, upper]``) and
+    ``shrink_distance`` (the total distance each end moved back) record the dynamics.
 
     With ``initial="first_batch"`` the first accepted update places both ends where that batch's
     extreme targets sit ``margin`` bins inside, whatever ``[v_min, v_max]`` is (a batch whose
@@ -1344,7 +1362,10 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
             # e = extreme + margin (e + E) / m, i.e. e = (m extreme + margin E) / (m - margin)
             # (the joint solve's own answer, up to rounding, when the other end stays put)
             alone = grow & shrink.flip(0)
-            solo = (m * anchor + self.margin * new_ends.flip(0)) / (m - self.margin)
+            # (divided first: m * anchor overflows float32 for ends beyond max / m)
+            solo = anchor * (m / (m - self.margin)) + new_ends.flip(0) * (
+                self.margin / (m - self.margin)
+            )
             new_ends = torch.where(alone, torch.lerp(ends, solo.to(dtype), rate), new_ends)
             # a growth only moves outwards, a shrink only inwards
             new_ends = torch.where(grow, torch.maximum(new_ends, ends), new_ends)
@@ -1357,7 +1378,7 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
                 spread = extreme.sum()  # = max - min, since index 0 is mirrored
                 resolvable = spread > m * math.sqrt(torch.finfo(dtype).eps) * extreme.abs().max()
                 half = 0.5 * torch.where(
-                    resolvable, spread * m / (m - 2.0 * self.margin), ends.sum()
+                    resolvable, spread * (m / (m - 2.0 * self.margin)), ends.sum()
                 )
                 middle = 0.5 * (extreme[1] - extreme[0])
                 placed = torch.stack([half - middle, middle + half])
@@ -1391,6 +1412,8 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
         low, high = self.lower.item(), self.upper.item()
         width = (high - low) / m
         ends = (-low, high)  # distances outwards: index 0 is the lower end, mirrored
+        if target.dtype != self.lower.dtype:  # read in the interval's dtype, as the tensor path
+            target = target.to(self.lower.dtype)  # does (beyond float32's range: infinite)
         t_min, t_max = torch.aminmax(target)
         extreme = (-t_min.item(), t_max.item())
         old_streak, old_extreme = self.calm_streak.tolist(), self.calm_extreme.tolist()
@@ -1423,7 +1446,7 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
         new_ends = [_lerp(ends[i], anchor[i] + margin * new_width, rate[i]) for i in (0, 1)]
         for i in (0, 1):
             if grow[i] and shrink[1 - i]:  # rests against where the other end actually goes
-                solo = (m * anchor[i] + margin * new_ends[1 - i]) / (m - margin)
+                solo = anchor[i] * (m / (m - margin)) + new_ends[1 - i] * (margin / (m - margin))
                 new_ends[i] = _lerp(ends[i], solo, rate[i])
         for i in (0, 1):  # a growth only moves outwards, a shrink only inwards
             if grow[i]:
@@ -1434,7 +1457,7 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
             spread = extreme[0] + extreme[1]  # max - min
             eps = torch.finfo(self.lower.dtype).eps
             resolvable = spread > m * math.sqrt(eps) * max(abs(extreme[0]), abs(extreme[1]))
-            half = 0.5 * (spread * m / (m - 2.0 * margin) if resolvable else ends[0] + ends[1])
+            half = 0.5 * (spread * (m / (m - 2.0 * margin)) if resolvable else ends[0] + ends[1])
             middle = 0.5 * (extreme[1] - extreme[0])
             new_ends = [half - middle, middle + half]
             grow, shrink, streak = [False, False], [False, False], [0, 0]
