@@ -319,6 +319,46 @@ def test_the_two_sided_controller_at_the_edge_of_float32_agrees_on_both_paths(
         assert torch.isfinite(support.calm_extreme).all(), dense
 
 
+@pytest.mark.parametrize("with_logits", [False, True], ids=["no_logits", "logits"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_eager_cpu_dysel_step_is_the_tensor_step(monkeypatch, with_logits, dtype):
+    """DySELSupport's eager CPU update takes its Adam step (ends and dual multiplier) on Python
+    floats, the tensor path (GPUs, torch.compile) on 3-element tensors: from the same state,
+    over 100 updates on targets in [-40, 60], the same interval (to 8 eps of its size), the
+    same moments and multiplier (to 64 eps of their own size: Adam divides by the root of the
+    second moment) and the same counts; then 300 updates inside the interval, where the
+    constraint holds and the multiplier is driven to its floor of 0."""
+    # (epsilon 0.5: a constraint violated by the first batches, then held by a margin)
+    kwargs = {"lr": 0.05, "dual_lr": 0.05, "epsilon": 0.5}
+    host = DySELSupport(-1.0, 1.0, 51, **kwargs).to(dtype)
+    dense = DySELSupport(-1.0, 1.0, 51, **kwargs).to(dtype)
+    gen = torch.Generator().manual_seed(4)
+    eps = torch.finfo(dtype).eps
+    active = floored = 0
+    for step in range(400):
+        low, span = (-40.0, 100.0) if step < 100 else (5.0, 2.0)
+        y = (torch.rand(256, generator=gen, dtype=torch.float64) * span + low).to(dtype)
+        logits = torch.randn(256, 51, generator=gen).to(dtype) if with_logits else None
+        dense.load_state_dict(host.state_dict())
+        host.update(y, logits=logits)
+        with _dense(monkeypatch):
+            dense.update(y, logits=logits)
+        scale = max(abs(host.lower.item()), abs(host.upper.item()))
+        for end in ("lower", "upper"):
+            a, b = getattr(host, end).item(), getattr(dense, end).item()
+            assert abs(a - b) <= 8 * eps * scale, (step, end, a, b)
+        for name in ("multiplier", "exp_avg", "exp_avg_sq", "mean_truncated_mass"):
+            a, b = getattr(host, name), getattr(dense, name)
+            tol = 64 * eps * a.abs().max().item()
+            assert torch.allclose(a, b, rtol=0, atol=tol), (step, name, a.tolist(), b.tolist())
+        assert host.num_updates.item() == dense.num_updates.item() == step + 1
+        assert host.num_skipped_updates.item() == dense.num_skipped_updates.item() == 0
+        active += host.multiplier.item() > 0.0
+        floored += step >= 100 and host.multiplier.item() == 0.0
+    assert host.upper.item() - host.lower.item() > 10.0  # it moved
+    assert active > 0 and floored > 0  # the constraint was active, then held
+
+
 def test_running_stats_in_float64_use_the_exact_momentum():
     """A float64 RunningStatsSupport averages with momentum 0.1 itself, not its float32
     rounding (0.10000000149): the mean after two batches is the hand-computed average to

@@ -68,6 +68,20 @@ def _lerp(start: float, end: float, weight: float) -> float:
     return end - (end - start) * (1.0 - weight)
 
 
+def _symlog(x: float) -> float:
+    """:func:`torchrl_ahl.functional.symlog` of a Python float."""
+    return math.copysign(math.log1p(abs(x)), x)
+
+
+def _symexp(x: float) -> float:
+    """:func:`torchrl_ahl.functional.symexp` of a Python float (infinite where it overflows,
+    as the tensor's is, not an ``OverflowError``)."""
+    try:
+        return math.copysign(math.expm1(abs(x)), x)
+    except OverflowError:
+        return math.copysign(math.inf, x)
+
+
 def _store(buffer: Tensor, values: list) -> None:
     """Write the Python ``values`` into the small CPU ``buffer`` (one copy, none if equal)."""
     if buffer.tolist() != values:
@@ -1649,6 +1663,10 @@ class DySELSupport(IntervalSupport):
     ) -> None:
         with torch.no_grad():
             grads, trunc = self.support_grad(target, logits)
+            if _on_host(target) and not self.symlog:
+                if accept:
+                    self._step_on_host(grads.tolist(), trunc.item())
+                return
             width = (self.upper - self.lower) / self.num_bins
             # measured in bins (times w), and through v = symexp(theta): dv / dtheta = 1 + |v|
             ends = torch.stack([self.lower, self.upper])
@@ -1659,8 +1677,11 @@ class DySELSupport(IntervalSupport):
             b1, b2 = self.betas
             exp_avg = torch.lerp(self.exp_avg, grad, 1 - b1)
             exp_avg_sq = torch.lerp(self.exp_avg_sq, grad * grad, 1 - b2)
-            t = (self.num_updates + 1).to(grad.dtype)
+            # the bias corrections in float64, as torch.optim.Adam takes them in Python floats:
+            # 0.999 rounded to float32 and raised to the power t was 1.2e-5 off at t = 100
+            t = (self.num_updates + 1).to(torch.float64)
             step = (exp_avg / (1 - b1**t)) / ((exp_avg_sq / (1 - b2**t)).sqrt() + self.adam_eps)
+            step = step.to(grad.dtype)
             new_ends = F.symexp(F.symlog(ends) - self.lr * step[:2])
             multiplier = (self.multiplier - self.dual_lr * step[2]).clamp_min(0.0)
             # non-finite ends are _set_interval's to refuse (and count), as for every strategy
@@ -1671,6 +1692,44 @@ class DySELSupport(IntervalSupport):
             self.exp_avg_sq.copy_(torch.where(accept, exp_avg_sq, self.exp_avg_sq))
             self.mean_truncated_mass.copy_(torch.where(accept, trunc, self.mean_truncated_mass))
             self.num_updates.add_(accept)
+
+    def _step_on_host(self, grads: list[list[float]], trunc: float) -> None:
+        """:meth:`_update`'s Adam step of an accepted batch on the eager CPU path
+        (``_on_host``, not ``symlog``), from :meth:`support_grad`'s rows and truncated mass, in
+        Python floats (float64): the same step as the tensor path's, without its 45 operator
+        calls on 3-element tensors. ``tests/test_supports.py`` checks it against that path."""
+        low, high = self.lower.item(), self.upper.item()
+        width = (high - low) / self.num_bins
+        multiplier = self.multiplier.item()
+        ends = (low, high)
+        # measured in bins (times w), and through v = symexp(theta): dv / dtheta = 1 + |v|
+        grad = [
+            width * (grads[0][i] + grads[1][i] + multiplier * grads[2][i]) * (1.0 + abs(ends[i]))
+            for i in (0, 1)
+        ]
+        grad.append(self.epsilon - trunc)  # dual ascent: the multiplier descends the violation
+        b1, b2 = self.betas
+        exp_avg = [_lerp(a, g, 1 - b1) for a, g in zip(self.exp_avg.tolist(), grad, strict=True)]
+        exp_avg_sq = [
+            _lerp(a, g * g, 1 - b2) for a, g in zip(self.exp_avg_sq.tolist(), grad, strict=True)
+        ]
+        t = self.num_updates.item() + 1
+        step = [
+            (a / (1 - b1**t)) / (math.sqrt(v / (1 - b2**t)) + self.adam_eps)
+            for a, v in zip(exp_avg, exp_avg_sq, strict=True)
+        ]
+        new_ends = [_symexp(_symlog(ends[i]) - self.lr * step[i]) for i in (0, 1)]
+        multiplier = max(multiplier - self.dual_lr * step[2], 0.0)
+        if not math.isfinite(multiplier):  # refused, and not counted, as on the tensor path
+            return
+        lower, upper = new_ends
+        if not self._set_centred_on_host(_lerp(lower, upper, 0.5), 0.5 * (upper - lower)):
+            return
+        self.multiplier.fill_(multiplier)
+        _store(self.exp_avg, exp_avg)
+        _store(self.exp_avg_sq, exp_avg_sq)
+        self.mean_truncated_mass.fill_(trunc)
+        self.num_updates.add_(1)
 
     def extra_repr(self) -> str:
         return (
