@@ -280,6 +280,7 @@ def test_the_eager_cpu_step_is_the_dense_step_in_float64_scalars(monkeypatch, kw
 
 
 PLACED = 1e37 * 51 / (51 - 2 * 0.75 * NormalDist().inv_cdf(0.99))  # margin 1.745 bins each side
+SPREAD = PLACED / 1e37 * 0.05e38  # the same placement, of a spread of 1e37 about 1.85e38
 
 
 def test_a_covered_batch_leaves_a_symlog_interval_bitwise_where_it_is():
@@ -301,8 +302,14 @@ def test_a_covered_batch_leaves_a_symlog_interval_bitwise_where_it_is():
         ([0.0, 1e39], {"grow_rate": 1e-4}, (-1.0, 1.0, 0, 1)),
         # placed on targets of +-1e37 (m times that overflows float32: divided first)
         ([-1e37, 1e37], {"initial": "first_batch"}, (-PLACED, PLACED, 1, 0)),
+        # both extremes above 1.7e38: their sum overflows, their halves do not
+        (
+            [1.8e38, 1.9e38],
+            {"initial": "first_batch"},
+            (1.85e38 - SPREAD, 1.85e38 + SPREAD, 1, 0),
+        ),
     ],
-    ids=["float64_beyond_float32", "near_float32_max"],
+    ids=["float64_beyond_float32", "near_float32_max", "same_sign_near_float32_max"],
 )
 def test_the_two_sided_controller_at_the_edge_of_float32_agrees_on_both_paths(
     monkeypatch, y, kwargs, expected
@@ -315,7 +322,7 @@ def test_the_two_sided_controller_at_the_edge_of_float32_agrees_on_both_paths(
         with _dense(monkeypatch) if dense else contextlib.nullcontext():
             support.update(torch.tensor(y, dtype=torch.float64))
         got = _ends_and_counts(support)
-        assert got == pytest.approx(expected, rel=1e-4), dense
+        assert got == pytest.approx(expected, rel=1e-6), dense
         assert torch.isfinite(support.calm_extreme).all(), dense
 
 
@@ -326,7 +333,8 @@ def test_the_eager_cpu_dysel_step_is_the_tensor_step(monkeypatch, with_logits, d
     floats, the tensor path (GPUs, torch.compile) on 3-element tensors: from the same state,
     over 100 updates on targets in [-40, 60], the same interval (to 8 eps of its size), the
     same moments and multiplier (to 64 eps of their own size: Adam divides by the root of the
-    second moment) and the same counts; then 300 updates inside the interval, where the
+    second moment; the multiplier, a difference, to 64 eps of its terms) and the same counts;
+    then 300 updates inside the interval, where the
     constraint holds and the multiplier is driven to its floor of 0."""
     # (epsilon 0.5: a constraint violated by the first batches, then held by a margin)
     kwargs = {"lr": 0.05, "dual_lr": 0.05, "epsilon": 0.5}
@@ -340,6 +348,7 @@ def test_the_eager_cpu_dysel_step_is_the_tensor_step(monkeypatch, with_logits, d
         y = (torch.rand(256, generator=gen, dtype=torch.float64) * span + low).to(dtype)
         logits = torch.randn(256, 51, generator=gen).to(dtype) if with_logits else None
         dense.load_state_dict(host.state_dict())
+        previous = host.multiplier.item()
         host.update(y, logits=logits)
         with _dense(monkeypatch):
             dense.update(y, logits=logits)
@@ -349,7 +358,10 @@ def test_the_eager_cpu_dysel_step_is_the_tensor_step(monkeypatch, with_logits, d
             assert abs(a - b) <= 8 * eps * scale, (step, end, a, b)
         for name in ("multiplier", "exp_avg", "exp_avg_sq", "mean_truncated_mass"):
             a, b = getattr(host, name), getattr(dense, name)
-            tol = 64 * eps * a.abs().max().item()
+            size = a.abs().max().item()
+            if name == "multiplier":  # previous - dual_lr * step, |step| up to about 1
+                size = max(size, previous, kwargs["dual_lr"])
+            tol = 64 * eps * size
             assert torch.allclose(a, b, rtol=0, atol=tol), (step, name, a.tolist(), b.tolist())
         assert host.num_updates.item() == dense.num_updates.item() == step + 1
         assert host.num_skipped_updates.item() == dense.num_skipped_updates.item() == 0
@@ -357,6 +369,29 @@ def test_the_eager_cpu_dysel_step_is_the_tensor_step(monkeypatch, with_logits, d
         floored += step >= 100 and host.multiplier.item() == 0.0
     assert host.upper.item() - host.lower.item() > 10.0  # it moved
     assert active > 0 and floored > 0  # the constraint was active, then held
+
+
+@pytest.mark.parametrize(
+    ("ends", "kwargs", "y"),
+    [
+        # the multiplier's step overflows float32: refused, not counted
+        ((-1.0, 1.0), {"initial_lambda": 3e38, "dual_lr": 1e38}, [-50.0, 0.0, 50.0]),
+        # a gradient beyond 1.8e19 squares to inf: refused, not counted, the moments kept
+        ((-1e18, 1e18), {"lr": 3.0, "initial_lambda": 1e6}, [3e18, -3e18, 0.0]),
+    ],
+    ids=["multiplier_overflow", "second_moment_overflow"],
+)
+def test_a_dysel_step_beyond_float32_is_refused_on_both_paths(monkeypatch, ends, kwargs, y):
+    """A DySEL step whose multiplier or second moment does not fit float32 leaves every buffer
+    as it was and counts nothing, on the eager CPU path as on the tensor path (the CPU path
+    raised on writing the multiplier; an inf second moment froze every later step)."""
+    for dense in (False, True):
+        support = DySELSupport(*ends, 51, **kwargs)
+        before = {k: v.clone() for k, v in support.state_dict().items()}
+        with _dense(monkeypatch) if dense else contextlib.nullcontext():
+            support.update(torch.tensor(y))
+        for name, value in support.state_dict().items():
+            assert torch.equal(value, before[name]), (dense, name)
 
 
 def test_running_stats_in_float64_use_the_exact_momentum():

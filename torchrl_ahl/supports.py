@@ -399,7 +399,8 @@ class Support(nn.Module):
         (:class:`DySELSupport`, ``uses_logits``), and ``reward`` only by the reward heuristics
         (``uses_rewards``); the others ignore them. A batch containing a non-finite value (among
         the rewards and the logits only where they are used) is skipped and counted in
-        ``num_skipped_updates``. No-op in eval mode.
+        ``num_skipped_updates``. No-op in eval mode. A strategy that reads the rewards
+        (``uses_rewards``) raises ``ValueError`` when given none, before any other check.
 
         ``mask``, a boolean tensor of ``target``'s shape, keeps only the samples where it is
         ``True`` (the losses pass the validity mask TorchRL's ``_reduce_loss`` applies: padding
@@ -933,10 +934,11 @@ class AdaptiveSupport(IntervalSupport):
             centre += self.centre_momentum * (target.mean().item() - centre)
         if self.symlog:
             dtype = self.lower.dtype
+            device = self.lower.device
             fits = self._set_centred(
-                torch.tensor(centre, dtype=dtype),
-                torch.tensor(half, dtype=dtype),
-                torch.ones((), dtype=torch.bool),
+                torch.tensor(centre, dtype=dtype, device=device),
+                torch.tensor(half, dtype=dtype, device=device),
+                torch.ones((), dtype=torch.bool, device=device),
             ).item()
         else:
             fits = self._set_centred_on_host(centre, half)
@@ -1394,7 +1396,7 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
                 half = 0.5 * torch.where(
                     resolvable, spread * (m / (m - 2.0 * self.margin)), ends.sum()
                 )
-                middle = 0.5 * (extreme[1] - extreme[0])
+                middle = 0.5 * extreme[1] - 0.5 * extreme[0]  # halved first: no overflow
                 placed = torch.stack([half - middle, middle + half])
                 new_ends = torch.where(first, placed, new_ends)
                 # the placement is neither a growth nor a shrink: no controller state follows
@@ -1472,7 +1474,7 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
             eps = torch.finfo(self.lower.dtype).eps
             resolvable = spread > m * math.sqrt(eps) * max(abs(extreme[0]), abs(extreme[1]))
             half = 0.5 * (spread * (m / (m - 2.0 * margin)) if resolvable else ends[0] + ends[1])
-            middle = 0.5 * (extreme[1] - extreme[0])
+            middle = 0.5 * extreme[1] - 0.5 * extreme[0]
             new_ends = [half - middle, middle + half]
             grow, shrink, streak = [False, False], [False, False], [0, 0]
             since, patience = [s + 1 for s in old_since], old_patience
@@ -1677,15 +1679,18 @@ class DySELSupport(IntervalSupport):
             b1, b2 = self.betas
             exp_avg = torch.lerp(self.exp_avg, grad, 1 - b1)
             exp_avg_sq = torch.lerp(self.exp_avg_sq, grad * grad, 1 - b2)
-            # the bias corrections in float64, as torch.optim.Adam takes them in Python floats:
-            # 0.999 rounded to float32 and raised to the power t was 1.2e-5 off at t = 100
+            # the bias corrections' powers in float64, as torch.optim.Adam takes them in Python
+            # floats (0.999 rounded to float32 and raised to the power t was 1.2e-5 off at
+            # t = 100); the corrections are then rounded once, into the moments' dtype
             t = (self.num_updates + 1).to(torch.float64)
             step = (exp_avg / (1 - b1**t)) / ((exp_avg_sq / (1 - b2**t)).sqrt() + self.adam_eps)
-            step = step.to(grad.dtype)
             new_ends = F.symexp(F.symlog(ends) - self.lr * step[:2])
             multiplier = (self.multiplier - self.dual_lr * step[2]).clamp_min(0.0)
             # non-finite ends are _set_interval's to refuse (and count), as for every strategy
-            accept = accept & F._all_finite(multiplier)
+            # moments or a multiplier beyond the dtype (a gradient above 1.8e19 squares to inf
+            # in float32) are refused, not counted, and the state kept: an inf second moment
+            # would freeze every later step at 0
+            accept = accept & F._all_finite(torch.cat([multiplier.reshape(1), exp_avg_sq]))
             accept = accept & self._set_interval(new_ends[0], new_ends[1], accept)
             self.multiplier.copy_(torch.where(accept, multiplier, self.multiplier))
             self.exp_avg.copy_(torch.where(accept, exp_avg, self.exp_avg))
@@ -1720,7 +1725,10 @@ class DySELSupport(IntervalSupport):
         ]
         new_ends = [_symexp(_symlog(ends[i]) - self.lr * step[i]) for i in (0, 1)]
         multiplier = max(multiplier - self.dual_lr * step[2], 0.0)
-        if not math.isfinite(multiplier):  # refused, and not counted, as on the tensor path
+        # refused, and not counted, as on the tensor path: a multiplier, a squared gradient or
+        # a second moment beyond the dtype (NaN compares False)
+        top = torch.finfo(self.multiplier.dtype).max
+        if not all(abs(x) <= top for x in (multiplier, *(g * g for g in grad), *exp_avg_sq)):
             return
         lower, upper = new_ends
         if not self._set_centred_on_host(_lerp(lower, upper, 0.5), 0.5 * (upper - lower)):
