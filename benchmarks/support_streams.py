@@ -24,7 +24,7 @@ The streams (``U[a, b]``: uniform targets; coverage is computed exactly, not sam
 - ``gaussian``: from [-1, 1], ``N(30, 20^2)`` for 6,000 updates (range: +-3 sd; ``covered`` is
   the Gaussian mass inside); ``spread%`` and ``flips`` are the width's spread (its largest
   over its smallest value, minus 1) and the number of reversals of its direction over the last
-  1,000 updates.
+  1,000 updates (moves within float32's rounding of the ends are not counted).
 
 With no critic there are no logits: DySEL (``dysel``) runs without its cross-entropy term,
 on its width and coverage terms only (what its ``update`` does when given no logits), which is
@@ -115,7 +115,7 @@ def run_stream(name: str, strategy: str, scale: float = 1.0, seed: int = 0) -> d
     start, phases = STREAMS[name]
     support = STRATEGIES[strategy](*start)
     gen = torch.Generator().manual_seed(seed)
-    cover, worst, widths, t = None, None, [], 0
+    cover, worst, widths, sizes, t = None, None, [], [], 0
     for index, phase in enumerate(phases):
         last = index == len(phases) - 1
         for step in range(max(1, int(phase.updates * scale))):
@@ -128,6 +128,7 @@ def run_stream(name: str, strategy: str, scale: float = 1.0, seed: int = 0) -> d
             t += 1
             v_min, v_max = support.v_min.item(), support.v_max.item()
             widths.append(v_max - v_min)
+            sizes.append(max(abs(v_min), abs(v_max)))
             covered = _coverage(v_min, v_max, low, high, phase.gaussian)
             if last:
                 if name == "collapse":
@@ -140,8 +141,7 @@ def run_stream(name: str, strategy: str, scale: float = 1.0, seed: int = 0) -> d
                     worst = covered if worst is None else min(worst, covered)
     inside = max(0.0, min(v_max, high) - max(v_min, low))
     tail = widths[-1000:]
-    changes = [b - a for a, b in zip(tail, tail[1:], strict=False) if b != a]
-    flips = sum((a > 0) != (b > 0) for a, b in zip(changes, changes[1:], strict=False))
+    flips = count_flips(tail, sizes[-1000:])
     return {
         "stream": name,
         "strategy": strategy,
@@ -153,6 +153,21 @@ def run_stream(name: str, strategy: str, scale: float = 1.0, seed: int = 0) -> d
         "flips": str(flips),
         "interval": f"[{v_min:.4g}, {v_max:.4g}]",
     }
+
+
+def count_flips(widths: list[float], sizes: list[float]) -> int:
+    """Reversals of direction in a series of widths, counting only moves beyond the float32
+    rounding of the interval (``sizes``: its largest end in magnitude at each step): each end
+    is rounded to float32 on its own, so the width of an interval that only shifts changes by
+    up to an ulp of each end, about 2 eps32 of the larger; a move of at most 4 eps32 of it is
+    rounding, not a move."""
+    eps = torch.finfo(torch.float32).eps
+    changes = [
+        b - a
+        for a, b, size in zip(widths, widths[1:], sizes[1:], strict=False)
+        if abs(b - a) > 4 * eps * size
+    ]
+    return sum((a > 0) != (b > 0) for a, b in zip(changes, changes[1:], strict=False))
 
 
 def _percent(share: float | None) -> str:

@@ -55,6 +55,15 @@ def test_fixed_support_row_is_the_hand_computed_one():
     assert row["interval"] == "[-1, 1]"
 
 
+def test_flips_count_reversals_of_real_moves_and_not_rounding():
+    """A width that grows, shrinks and grows again reverses twice; one that only jitters by the
+    float32 rounding of its ends (an interval near 100 shifted along) never reverses."""
+    assert support_streams.count_flips([10.0, 11.0, 10.5, 12.0], [6.0] * 4) == 2
+    ulp = 2.0 ** (6 - 23)  # an ulp of float32 at 100 (2^6 <= 100 < 2^7)
+    jitter = [50.0, 50.0 + 2 * ulp, 50.0, 50.0 + 2 * ulp, 50.0 - 2 * ulp]  # both ends rounded
+    assert support_streams.count_flips(jitter, [100.0] * 5) == 0
+
+
 def test_coverage_is_exact_for_uniform_and_gaussian_targets():
     assert support_streams._coverage(-1.0, 1.0, 0.0, 4.0, None) == 0.25
     assert support_streams._coverage(5.0, 6.0, 0.0, 4.0, None) == 0.0
