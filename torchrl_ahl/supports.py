@@ -455,7 +455,8 @@ class Support(nn.Module):
         """Strategy-specific update; ``target`` is finite and in the support's space, ``reward``
         finite, or ``None`` unless the class sets ``uses_rewards``, ``logits`` finite, or ``None``
         unless it sets ``uses_logits``, and every state change must be masked by the boolean
-        scalar ``accept``."""
+        scalar ``accept``. On the eager CPU path (``_on_host``) :meth:`update` has already
+        skipped a non-finite batch, so ``accept`` is true there and needs no host read."""
 
     def extra_repr(self) -> str:
         parts = [
@@ -556,10 +557,17 @@ class IntervalSupport(Support):
         Python floats: the same floors and the same refusal of an interval that does not fit the
         dtype, in float64 arithmetic rounded once into the interval's dtype (one ``fill_`` per
         end instead of 16 operator calls; re-centring ``lower`` and ``upper`` moves neither, as
-        float32 arithmetic can by an ulp). Not for ``symlog`` supports, whose ends must also
-        decode to finite values in the dtype: those take :meth:`_set_centred`. Returns whether
+        float32 arithmetic can by an ulp). A ``symlog`` interval, whose ends must also decode to
+        finite values in the dtype, goes through :meth:`_set_centred` itself. Returns whether
         the interval fits, counting a refused one in ``num_skipped_updates``."""
         dtype = self.lower.dtype
+        if self.symlog:
+            device = self.lower.device
+            return self._set_centred(
+                torch.tensor(centre, dtype=dtype, device=device),
+                torch.tensor(half, dtype=dtype, device=device),
+                torch.ones((), dtype=torch.bool, device=device),
+            ).item()
         info = torch.finfo(dtype)
         # max() keeps a NaN half-width in first place: refused below, as _set_centred does
         half = max(half, _MIN_HALF_WIDTH, 4.0 * self.num_bins * info.eps * abs(centre))
@@ -572,6 +580,11 @@ class IntervalSupport(Support):
         else:
             self.num_skipped_updates.add_(1)
         return fits
+
+    def _set_interval_on_host(self, lower: float, upper: float) -> bool:
+        """:meth:`_set_interval` of Python floats: :meth:`_set_centred_on_host` of
+        ``[lower, upper]``."""
+        return self._set_centred_on_host(_lerp(lower, upper, 0.5), 0.5 * (upper - lower))
 
     def extra_repr(self) -> str:
         return (
@@ -895,18 +908,16 @@ class AdaptiveSupport(IntervalSupport):
         step_bound = torch.finfo(dtype).eps / 8.0 / self.lr
         return quiet_reach(self.num_bins, self.sigma_ratio, step_bound)
 
-    def _update_on_host(self, target: Tensor, accept: bool) -> None:
-        """:meth:`_update` on the eager CPU path (``_on_host``): the interval's scalars in
-        Python floats (float64), the gradient on the targets as on every path; a ``symlog``
-        interval is set by :meth:`_set_centred` (its ends must also decode to finite values).
+    def _update_on_host(self, target: Tensor) -> None:
+        """:meth:`_update` of an accepted batch on the eager CPU path (``_on_host``): the
+        interval's scalars in Python floats (float64), the gradient on the targets as on every
+        path.
 
         A batch leaves the interval bitwise where it is, without computing the gradient, when
         the half-width is above the floors :meth:`_set_centred` would raise it to and the batch
         is empty (a gradient of exactly 0) or, with a fixed centre, every target
         ``t = (y - c) / xi`` lies within :meth:`_quiet_reach` (the exact step is then below an
         eighth of the dtype's resolution, and so rounds to no change at all)."""
-        if not accept:
-            return
         lower, upper = self.lower.item(), self.upper.item()
         # exact in float64 for float32 ends, so that a step of 0 gives the same ends back
         centre, half = 0.5 * (lower + upper), 0.5 * (upper - lower)
@@ -932,25 +943,15 @@ class AdaptiveSupport(IntervalSupport):
             half = math.inf
         if self.track_centre:  # after the step, which is taken about the current centre
             centre += self.centre_momentum * (target.mean().item() - centre)
-        if self.symlog:
-            dtype = self.lower.dtype
-            device = self.lower.device
-            fits = self._set_centred(
-                torch.tensor(centre, dtype=dtype, device=device),
-                torch.tensor(half, dtype=dtype, device=device),
-                torch.ones((), dtype=torch.bool, device=device),
-            ).item()
-        else:
-            fits = self._set_centred_on_host(centre, half)
-        if fits:
+        if self._set_centred_on_host(centre, half):
             self.num_updates.add_(1)
 
     def _update(
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
         with torch.no_grad():
-            if _on_host(target):
-                self._update_on_host(target, bool(accept))
+            if _on_host(target):  # accept is true there (see Support._update)
+                self._update_on_host(target)
                 return
             centre, half = self.centre, self.half_width
             t = ((target - centre) / half).reshape(-1)
@@ -1319,9 +1320,8 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
         self, target: Tensor, reward: Tensor | None, accept: Tensor, logits: Tensor | None
     ) -> None:
         with torch.no_grad():
-            if _on_host(target) and not self.symlog:
-                if accept:
-                    self._update_on_host(target)
+            if _on_host(target) and not self.symlog:  # accept is true there
+                self._update_on_host(target)
                 return
             dtype = self.lower.dtype
             m = self.num_bins
@@ -1478,8 +1478,7 @@ class TwoSidedAdaptiveSupport(IntervalSupport):
             new_ends = [half - middle, middle + half]
             grow, shrink, streak = [False, False], [False, False], [0, 0]
             since, patience = [s + 1 for s in old_since], old_patience
-        lower, upper = -new_ends[0], new_ends[1]
-        if not self._set_centred_on_host(_lerp(lower, upper, 0.5), 0.5 * (upper - lower)):
+        if not self._set_interval_on_host(-new_ends[0], new_ends[1]):
             return
         shrunk = [ends[i] - new_ends[i] if shrink[i] else 0.0 for i in (0, 1)]
         _store(self.calm_streak, streak)
@@ -1665,9 +1664,8 @@ class DySELSupport(IntervalSupport):
     ) -> None:
         with torch.no_grad():
             grads, trunc = self.support_grad(target, logits)
-            if _on_host(target) and not self.symlog:
-                if accept:
-                    self._step_on_host(grads.tolist(), trunc.item())
+            if _on_host(target) and not self.symlog:  # accept is true there
+                self._step_on_host(grads.tolist(), trunc.item())
                 return
             width = (self.upper - self.lower) / self.num_bins
             # measured in bins (times w), and through v = symexp(theta): dv / dtheta = 1 + |v|
@@ -1730,8 +1728,7 @@ class DySELSupport(IntervalSupport):
         top = torch.finfo(self.multiplier.dtype).max
         if not all(abs(x) <= top for x in (multiplier, *(g * g for g in grad), *exp_avg_sq)):
             return
-        lower, upper = new_ends
-        if not self._set_centred_on_host(_lerp(lower, upper, 0.5), 0.5 * (upper - lower)):
+        if not self._set_interval_on_host(*new_ends):
             return
         self.multiplier.fill_(multiplier)
         _store(self.exp_avg, exp_avg)
