@@ -131,6 +131,9 @@ class GracefulExit:
         self._previous: dict[int, object] = {}
         #: the status :meth:`_watch_exit` ends a blocked exit with
         self.exit_code = 0
+        self._lock = threading.Lock()
+        self._wakeup: tuple[int, int] | None = None  # the pipe the watcher reads (_watch_signals)
+        self._previous_wakeup = -1
         for sig in self.signals():
             try:
                 self._previous[sig] = signal.signal(sig, self._handle)
@@ -142,6 +145,70 @@ class GracefulExit:
                     stacklevel=2,
                 )
                 break
+        if self._previous:
+            self._start_watcher()
+
+    def _start_watcher(self) -> None:
+        """Watch the signals from a thread of their own, so that a signal is caught even while
+        the main thread is blocked in C for good.
+
+        The kernel hands a signal sent to the process (``kill``, SLURM's ``scancel``) to any of
+        its threads that does not block it; Python's C handler then notes it where it ran, but
+        runs the Python handler only in the main thread, at its next bytecode. A main thread
+        blocked in a read that nothing will answer (the collector's workers, killed by the same
+        signal, never acknowledge the weights it sent them) runs none: the process-group test
+        hung for 300 s that way, its main thread in ``_wait_for_ack``'s pipe read, no handler
+        run and so no watchdog started. The C handler also writes the signal's number to
+        :func:`signal.set_wakeup_fd`'s descriptor, whichever thread it ran in: a thread blocked
+        reading it calls :meth:`_handle` itself (and passes every byte on to a descriptor set
+        before, if any)."""
+        read, write = os.pipe()
+        os.set_blocking(write, False)  # as set_wakeup_fd requires
+        try:
+            self._previous_wakeup = signal.set_wakeup_fd(write, warn_on_full_buffer=False)
+        except (ValueError, OSError):  # not the main thread, or no such support here
+            os.close(read)
+            os.close(write)
+            return
+        self._wakeup = (read, write)
+        threading.Thread(target=self._watch_signals, args=(read,), daemon=True).start()
+
+    def _watch_signals(self, read: int) -> None:
+        ours = {int(sig) for sig in self._previous}
+        forward = self._previous_wakeup
+        stopped = False
+        while not stopped:
+            try:
+                data = os.read(read, 64)
+            except OSError:
+                return
+            stopped = not data or 0 in data  # closed, or finish()'s zero byte
+            data = data.replace(b"\0", b"")
+            if forward >= 0 and data:
+                try:
+                    os.write(forward, data)
+                except OSError:  # full or closed: its owner's loss, as for Python's own writes
+                    pass
+            for signum in data:
+                if signum in ours:
+                    self._handle(signum, None)
+        os.close(read)
+
+    def _stop_watcher(self) -> None:
+        """Give the wakeup descriptor back and end the watcher (a zero byte: no signal's)."""
+        if self._wakeup is None:
+            return
+        read, write = self._wakeup
+        self._wakeup = None
+        try:
+            signal.set_wakeup_fd(self._previous_wakeup)
+        except (ValueError, OSError):
+            pass
+        try:
+            os.write(write, b"\0")
+        except OSError:
+            pass
+        os.close(write)
 
     @staticmethod
     def signals() -> list[int]:
@@ -156,19 +223,24 @@ class GracefulExit:
         return signal.Signals(self.signum).name if self.signum is not None else ""
 
     def _handle(self, signum, frame) -> None:
-        if not self.requested:
-            timer = threading.Timer(self.grace_s, self._stuck)
-            timer.daemon = True
-            timer.start()
-            # should even the watchdog not get to run (a thread holding the interpreter in C
-            # code), every thread's traceback goes to stderr after four grace periods: from C,
-            # without the interpreter, so that a hang says where it is
-            try:
-                faulthandler.dump_traceback_later(4 * self.grace_s, exit=False, file=sys.__stderr__)
-            except (AttributeError, OSError, ValueError):  # no stderr with a file descriptor
-                pass
-        self.requested = True
-        self.signum = signum
+        # called in the main thread (Python's handler) and by the watcher (_watch_signals),
+        # for the same signal as often as not: the first call starts the watchdog
+        with self._lock:
+            if not self.requested:
+                timer = threading.Timer(self.grace_s, self._stuck)
+                timer.daemon = True
+                timer.start()
+                # should even the watchdog not get to run (a thread holding the interpreter in
+                # C code), every thread's traceback goes to stderr after four grace periods:
+                # from C, without the interpreter, so that a hang says where it is
+                try:
+                    faulthandler.dump_traceback_later(
+                        4 * self.grace_s, exit=False, file=sys.__stderr__
+                    )
+                except (AttributeError, OSError, ValueError):  # no stderr with a descriptor
+                    pass
+            self.requested = True
+            self.signum = signum
 
     def _stuck(self) -> None:
         """The run has not finished ``grace_s`` after the signal. A worker killed by the same
@@ -236,6 +308,7 @@ class GracefulExit:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
         self._previous = {}
+        self._stop_watcher()
         if not self.requested:
             return
         faulthandler.cancel_dump_traceback_later()  # the loop got here: no hang to report
