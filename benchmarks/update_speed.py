@@ -14,7 +14,10 @@ Subnormal floats are flushed to zero, as in the recipes.
 
 Methods: ``mse`` (TorchRL's own loss), ``hl_gauss`` (FixedSupport [-10, 10]), ``ahl_gauss``
 (AdaptiveSupport, the paper's objective over every target, started at HL-Gauss's [-10, 10]:
-the same encoding work, so the ratio to ``hl_gauss`` is the cost of adapting), ``ahl_pm1``
+the same encoding work, so the ratio to ``hl_gauss`` is the cost of adapting; on SAC its
+interval starts growing about 170 updates in, as the targets bootstrapped from the four fixed
+batches run away, and grows at every update after that, so most timed updates take the full
+step), ``ahl_pm1``
 (AdaptiveSupport started at [-1, 1], whose interval grows during the whole benchmark because
 most targets stay outside it: the worst case), ``two_sided`` (TwoSidedAdaptiveSupport
 started at [-10, 10]) and ``dysel`` (DySELSupport started at [-10, 10]; its update uses the

@@ -797,3 +797,35 @@ def test_a_list_of_critics_is_refused_naming_the_argument(algo):
     cls = type(loss)
     with pytest.raises(TypeError, match="takes one critic module .* not a list of critics"):
         cls(loss.actor_network, [critic, critic], support=support)
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_the_cpu_path_of_a_finite_batch_computes_what_the_masked_path_does(
+    algo, reduction, monkeypatch
+):
+    """Eagerly on the CPU a batch whose targets are all finite skips the masking of non-finite
+    ones in the cross-entropy and the diagnostics (one host sync, 15 fewer operator calls); the
+    masked path (what GPUs and ``torch.compile`` run, forced here) computes every output entry
+    and every gradient of the same loss on the same batch: bitwise the same."""
+    import torchrl_ahl.objectives as objectives
+
+    outs, grads = [], []
+    for host in (True, False):
+        loss = LOSSES[algo](FixedSupport(-2.0, 2.0, BINS), reduction=reduction)
+        with monkeypatch.context() as m:
+            if not host:
+                m.setattr(objectives, "_on_host", lambda x: False)
+            out = _call(loss, _data(discrete=algo == "dqn", reward_scale=3.0))
+        total = sum(out[k].sum() for k in out.keys() if k.startswith("loss"))
+        total.backward()
+        outs.append(out)
+        grads.append([p.grad for p in loss.parameters() if p.grad is not None])
+    assert set(outs[0].keys()) == set(outs[1].keys())
+    for key in outs[1].keys():
+        assert torch.equal(outs[0][key], outs[1][key]), key
+        assert outs[0][key].dtype == outs[1][key].dtype, key
+    assert 0 < outs[0]["out_of_range_fraction"].float().mean() < 1  # targets on both sides
+    assert len(grads[0]) == len(grads[1]) > 0
+    for a, b in zip(*grads, strict=True):
+        assert torch.equal(a, b)

@@ -30,7 +30,8 @@ AHL-Gaussian the update is one gradient step of the interval on the projection e
 ``HardUpdate`` never see the support).
 
 A non-finite target (a NaN or inf reward in one transition) is masked out of the critic loss:
-that sample's cross-entropy is replaced by 0 on the device (``torch.where``, no host sync), its
+that sample's cross-entropy is replaced by 0 on the device (``torch.where``, no host sync;
+eagerly on the CPU, where a sync is free, a batch without one skips that masking), its
 ``td_error`` priority is 0, and the batch's support update is skipped (see
 :meth:`~torchrl_ahl.Support.update`); ``nonfinite_target_fraction`` counts such samples.
 Positions TorchRL's loss mask drops (:func:`loss_mask`) are left out of the support update and
@@ -65,7 +66,7 @@ from torchrl.objectives.utils import _select_action_value, _vmap_func
 
 from torchrl_ahl import functional as F
 from torchrl_ahl.modules import CategoricalQValueCritic, deepcopy_module, find_support
-from torchrl_ahl.supports import Support
+from torchrl_ahl.supports import Support, _on_host
 
 __all__ = [
     "DIAGNOSTIC_KEYS",
@@ -164,7 +165,7 @@ def summarise_diagnostics(
     values: dict[str, Tensor],
     per_target: dict[str, Tensor],
     target: Tensor,
-    finite: Tensor,
+    finite: Tensor | None,
     reduction: str,
     valid: Tensor | None = None,
 ) -> dict[str, Tensor]:
@@ -176,9 +177,19 @@ def summarise_diagnostics(
     With ``reduction="none"``: one entry per sample (batch-level values broadcast, non-finite
     or masked targets' entries 0). Otherwise: scalars, per-target values averaged over the
     finite valid targets. Adds ``target_min`` / ``target_max`` (``+inf`` / ``-inf`` when no
-    target counts) and ``nonfinite_target_fraction`` (of the valid targets). No host sync.
+    target counts) and ``nonfinite_target_fraction`` (of the valid targets). ``finite=None``
+    says that every target is finite (a caller that checked it on the host).
+
+    No host sync, except eagerly on the CPU (where one costs nothing): there a batch without a
+    mask whose targets are all finite, the usual one, is summarised without the selects that
+    leave targets out (the same values in 6 or 7 operator calls instead of 19).
     """
     target = target.detach()
+    if valid is None and _on_host(target) and target.numel() > 0:
+        if finite is None or bool(finite.all()):
+            return _summarise_all(values, per_target, target, reduction)
+    if finite is None:
+        finite = torch.ones_like(target, dtype=torch.bool)
     counted = finite if valid is None else finite & valid
     nonfinite = (~finite if valid is None else valid & ~finite).to(target.dtype)
     values = {
@@ -205,6 +216,31 @@ def summarise_diagnostics(
         out["nonfinite_target_fraction"] = nonfinite.mean()
     else:
         out["nonfinite_target_fraction"] = nonfinite.sum() / valid.sum().clamp_min(1)
+    return out
+
+
+def _summarise_all(
+    values: dict[str, Tensor], per_target: dict[str, Tensor], target: Tensor, reduction: str
+) -> dict[str, Tensor]:
+    """:func:`summarise_diagnostics` of a non-empty batch in which every target counts: the
+    same entries without selecting the targets that count (a ``where`` that keeps every one is
+    the identity, and their masked sum over their count is the mean)."""
+    low, high = torch.aminmax(target)
+    values = {**values, "target_min": low, "target_max": high}
+    if not per_target:
+        if reduction == "none":
+            return {k: v.expand(target.shape) for k, v in values.items()}
+        return values
+    names = list(per_target)
+    stacked = torch.stack([per_target[k] for k in names])
+    if reduction == "none":
+        out = {k: v.expand(target.shape) for k, v in values.items()}
+        out.update(zip(names, stacked.unbind(0), strict=True))
+        out["nonfinite_target_fraction"] = torch.zeros_like(target)
+        return out
+    out = dict(values)
+    out.update(zip(names, stacked.mean(-1).unbind(0), strict=True))
+    out["nonfinite_target_fraction"] = target.new_zeros(())
     return out
 
 
@@ -405,12 +441,19 @@ class _CategoricalCriticMixin(DiagnosticsSwitch):
         so it neither trains the critic nor poisons its gradients.
         """
         target = target.detach()
-        finite = F._finite(target)
-        # 0 where not finite: where(finite, target, 0) in one op
-        safe_target = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0)
-        probs = self.support.encode(safe_target)
-        loss = -(probs * torch.log_softmax(logits, dim=-1)).sum(-1)
-        loss = torch.where(finite, loss, torch.zeros_like(loss))
+        if _on_host(target) and bool(F._all_finite(target)):
+            # eagerly on the CPU a host sync costs nothing: a batch of finite targets (the
+            # usual one) has nothing to mask
+            finite, safe_target = None, target
+            probs = self.support.encode(target)
+            loss = -(probs * torch.log_softmax(logits, dim=-1)).sum(-1)
+        else:
+            finite = F._finite(target)
+            # 0 where not finite: where(finite, target, 0) in one op
+            safe_target = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0)
+            probs = self.support.encode(safe_target)
+            loss = -(probs * torch.log_softmax(logits, dim=-1)).sum(-1)
+            loss = torch.where(finite, loss, torch.zeros_like(loss))
         if not self.log_diagnostics:
             return loss, {}
         diag = self.support.diagnostics(safe_target, probs)
