@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 import warnings
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 
@@ -106,6 +107,31 @@ def set_rng_state(state: dict) -> None:
     random.setstate(state["python"])
 
 
+def _restore_wakeup(fd: int) -> None:
+    """``signal.set_wakeup_fd(fd)``; none at all if ``fd`` was closed meanwhile (a signal's
+    byte must not go to whatever file reuses the number)."""
+    try:
+        signal.set_wakeup_fd(fd)
+    except (ValueError, OSError):
+        try:
+            signal.set_wakeup_fd(-1)
+        except (ValueError, OSError):  # not the main thread: nothing of ours to undo there
+            pass
+
+
+#: the GracefulExit objects whose watcher holds the wakeup descriptor (see _after_fork_in_child)
+_WATCHING: weakref.WeakSet = weakref.WeakSet()
+
+
+def _after_fork_in_child() -> None:
+    for flag in list(_WATCHING):
+        flag._forget_watcher_after_fork()
+    _WATCHING.clear()
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
 class GracefulExit:
     """Turns SIGTERM (what ``kill`` and SLURM send) and submitit's preemption signal (SIGUSR2
     unless ``SUBMITIT_PREEMPT_SIGNAL`` names another; SLURM sends it shortly before the time
@@ -131,7 +157,10 @@ class GracefulExit:
         self._previous: dict[int, object] = {}
         #: the status :meth:`_watch_exit` ends a blocked exit with
         self.exit_code = 0
-        self._lock = threading.Lock()
+        # taken, never given back, by whoever starts the watchdog first (a non-blocking
+        # acquire: a signal handler that waited for it could wait on its own thread)
+        self._watchdog_started = threading.Lock()
+        self._dump_armed = False
         self._wakeup: tuple[int, int] | None = None  # the pipe the watcher reads (_watch_signals)
         self._previous_wakeup = -1
         for sig in self.signals():
@@ -171,44 +200,67 @@ class GracefulExit:
             os.close(write)
             return
         self._wakeup = (read, write)
+        _WATCHING.add(self)
         threading.Thread(target=self._watch_signals, args=(read,), daemon=True).start()
 
     def _watch_signals(self, read: int) -> None:
         ours = {int(sig) for sig in self._previous}
         forward = self._previous_wakeup
-        stopped = False
-        while not stopped:
-            try:
+        try:
+            stopped = False
+            while not stopped:
                 data = os.read(read, 64)
-            except OSError:
-                return
-            stopped = not data or 0 in data  # closed, or finish()'s zero byte
-            data = data.replace(b"\0", b"")
-            if forward >= 0 and data:
-                try:
-                    os.write(forward, data)
-                except OSError:  # full or closed: its owner's loss, as for Python's own writes
-                    pass
-            for signum in data:
-                if signum in ours:
-                    self._handle(signum, None)
-        os.close(read)
+                stopped = not data or 0 in data  # closed, or finish()'s zero byte
+                data = data.replace(b"\0", b"")
+                if forward >= 0 and data:
+                    try:
+                        os.write(forward, data)
+                    except OSError:  # full or closed: its owner's loss, as for Python's writes
+                        pass
+                for signum in data:
+                    if signum in ours:
+                        self._caught_elsewhere(signum)
+        except OSError:
+            pass
+        finally:
+            os.close(read)
+
+    def _caught_elsewhere(self, signum: int) -> None:
+        """The watcher's share of :meth:`_handle`: only where nothing has started the watchdog
+        yet (the main thread's handler has not run), so that the bytes of a signal the main
+        thread handled change nothing (not ``signum`` of a later signal, not ``requested`` that
+        the loop's error path reset)."""
+        if self._start_watchdog():
+            self.requested = True
+            self.signum = signum
 
     def _stop_watcher(self) -> None:
         """Give the wakeup descriptor back and end the watcher (a zero byte: no signal's)."""
+        _WATCHING.discard(self)
         if self._wakeup is None:
             return
         read, write = self._wakeup
         self._wakeup = None
-        try:
-            signal.set_wakeup_fd(self._previous_wakeup)
-        except (ValueError, OSError):
-            pass
+        _restore_wakeup(self._previous_wakeup)
         try:
             os.write(write, b"\0")
         except OSError:
             pass
         os.close(write)
+
+    def _forget_watcher_after_fork(self) -> None:
+        """In a forked child: the pipe is the parent's, and the child's signals written into it
+        would reach the parent's watcher (a worker terminated at shutdown made the parent stop as
+        if signalled). The child gets the previous descriptor back and closes its copies."""
+        if self._wakeup is None:
+            return
+        _restore_wakeup(self._previous_wakeup)
+        for fd in self._wakeup:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._wakeup = None
 
     @staticmethod
     def signals() -> list[int]:
@@ -223,24 +275,27 @@ class GracefulExit:
         return signal.Signals(self.signum).name if self.signum is not None else ""
 
     def _handle(self, signum, frame) -> None:
-        # called in the main thread (Python's handler) and by the watcher (_watch_signals),
-        # for the same signal as often as not: the first call starts the watchdog
-        with self._lock:
-            if not self.requested:
-                timer = threading.Timer(self.grace_s, self._stuck)
-                timer.daemon = True
-                timer.start()
-                # should even the watchdog not get to run (a thread holding the interpreter in
-                # C code), every thread's traceback goes to stderr after four grace periods:
-                # from C, without the interpreter, so that a hang says where it is
-                try:
-                    faulthandler.dump_traceback_later(
-                        4 * self.grace_s, exit=False, file=sys.__stderr__
-                    )
-                except (AttributeError, OSError, ValueError):  # no stderr with a descriptor
-                    pass
-            self.requested = True
-            self.signum = signum
+        """Python's handler, in the main thread: the last signal caught is the one handed on."""
+        self._start_watchdog()
+        self.requested = True
+        self.signum = signum
+
+    def _start_watchdog(self) -> bool:
+        """Start :meth:`_stuck`'s timer, once: whether this call started it."""
+        if not self._watchdog_started.acquire(blocking=False):
+            return False
+        timer = threading.Timer(self.grace_s, self._stuck)
+        timer.daemon = True
+        timer.start()
+        # should even the watchdog not get to run (a thread holding the interpreter in C
+        # code), every thread's traceback goes to stderr after four grace periods: from C,
+        # without the interpreter, so that a hang says where it is
+        try:
+            faulthandler.dump_traceback_later(4 * self.grace_s, exit=False, file=sys.__stderr__)
+            self._dump_armed = True
+        except (AttributeError, OSError, ValueError):  # no stderr with a file descriptor
+            pass
+        return True
 
     def _stuck(self) -> None:
         """The run has not finished ``grace_s`` after the signal. A worker killed by the same
@@ -304,14 +359,18 @@ class GracefulExit:
         default handler (which would have ended the process), end it now with status 0, the
         checkpoint written: a sweep on Hydra's basic launcher stops there instead of starting
         its next job (one signal per job had to stop it)."""
+        # from here no watchdog starts: the watcher's late bytes of a handled signal included
+        self._watchdog_started.acquire(blocking=False)
         previous = self._previous.get(self.signum)
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
         self._previous = {}
         self._stop_watcher()
+        if self._dump_armed:  # the loop got here: no hang to report
+            faulthandler.cancel_dump_traceback_later()
+            self._dump_armed = False
         if not self.requested:
             return
-        faulthandler.cancel_dump_traceback_later()  # the loop got here: no hang to report
         # the checkpoint is written: what is left is the process's exit, which a dead worker
         # can block for good past the loop's watchdog (see _watch_exit)
         watch = threading.Thread(target=self._watch_exit, daemon=True)

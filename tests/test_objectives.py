@@ -829,3 +829,22 @@ def test_the_cpu_path_of_a_finite_batch_computes_what_the_masked_path_does(
     assert len(grads[0]) == len(grads[1]) > 0
     for a, b in zip(*grads, strict=True):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("host", [True, False])
+@pytest.mark.parametrize("algo", sorted(LOSSES))
+def test_a_two_dimensional_batch_reduces_to_the_flat_batchs_diagnostics(algo, host, monkeypatch):
+    """A (4, 4) batch holds the same 16 transitions as a (16,) one: its diagnostics are the
+    same scalars (they were averaged over the last dimension only, into 4 values, and the
+    masked path divided those sums by all 16), on the CPU path and on the masked one."""
+    import torchrl_ahl.objectives as objectives
+
+    if not host:
+        monkeypatch.setattr(objectives, "_on_host", lambda x: False)
+    data = _data(discrete=algo == "dqn", reward_scale=3.0)
+    flat = _call(LOSSES[algo](FixedSupport(-2.0, 2.0, BINS)), data)
+    square = _call(LOSSES[algo](FixedSupport(-2.0, 2.0, BINS)), data.reshape(4, 4))
+    for key in (*DIAGNOSTIC_KEYS, "target_min", "target_max"):
+        assert square[key].shape == (), key
+        torch.testing.assert_close(square[key], flat[key], rtol=1e-6, atol=1e-7, msg=key)
+    assert 0 < flat["out_of_range_fraction"] < 1

@@ -1724,6 +1724,82 @@ def test_the_signal_watcher_passes_signals_on_and_gives_the_wakeup_descriptor_ba
     assert lines[:3] == ["requested True", f"forwarded [{int(signal.SIGTERM)}]", "given back True"]
 
 
+def _flag_script(body: str) -> subprocess.CompletedProcess:
+    script = "import os, signal, sys, threading, time\nfrom recipes.checkpointing import " \
+             "GracefulExit\n" + textwrap.dedent(body)
+    return subprocess.run([PYTHON, "-c", script], cwd=ROOT, env=ENV, capture_output=True,
+                          text=True, timeout=60)
+
+
+def test_a_forked_childs_signal_does_not_reach_the_parents_run():
+    """A child forked while the run holds the wakeup descriptor (a fork-started worker, a
+    forking vector environment) inherits it: its own SIGTERM (a terminate() at shutdown)
+    wrote into the parent's pipe, and the parent stopped as if signalled. The child gives the
+    descriptor back at fork: the parent's run goes on. In a child process."""
+    result = _flag_script("""
+        flag = GracefulExit()
+        child = os.fork()
+        if child == 0:
+            os.kill(os.getpid(), signal.SIGTERM)  # the child's inherited handler takes it
+            time.sleep(0.5)
+            os._exit(0)
+        os.waitpid(child, 0)
+        time.sleep(0.5)
+        print("parent requested", flag.requested, flush=True)
+        flag.finish()
+        print("finished", flush=True)
+    """)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.splitlines() == ["parent requested False", "finished"]
+
+
+def test_a_second_signal_while_the_first_is_handled_does_not_hang():
+    """SLURM can send the preemption signal and SIGTERM close together, and Python runs a
+    handler inside another one: the second handler must not wait on the first (a lock held by
+    its own thread hung the run). Here the second arrives while the first starts the watchdog.
+    In a child process."""
+    result = _flag_script("""
+        flag = GracefulExit()
+        start = threading.Timer.start
+
+        def start_then_signal(self):
+            threading.Timer.start = start
+            os.kill(os.getpid(), signal.SIGUSR2)  # handled at the next bytecode, right here
+            for _ in range(10_000):
+                pass
+            start(self)
+
+        threading.Timer.start = start_then_signal
+        os.kill(os.getpid(), signal.SIGTERM)
+        print("handled", flag.requested, signal.Signals(flag.signum).name, flush=True)
+        try:
+            flag.finish()
+        except SystemExit as done:
+            print("exit", done.code, flush=True)
+    """)
+    assert result.returncode == 0, result.stderr[-2000:]
+    lines = [line for line in result.stdout.splitlines() if "stopping" not in line]
+    assert lines[0] in ("handled True SIGTERM", "handled True SIGUSR2")
+    assert lines[1] == "exit 0"
+
+
+def test_a_wakeup_descriptor_closed_meanwhile_is_not_set_back():
+    """The descriptor set before the run may be closed by its owner while the run holds the
+    wakeup: :meth:`GracefulExit.finish` then leaves none set, rather than the run's own, closed
+    pipe (whose number a later file reuses, and gets every signal's byte). In a child process."""
+    result = _flag_script("""
+        theirs, their_write = os.pipe()
+        os.set_blocking(their_write, False)
+        signal.set_wakeup_fd(their_write)
+        flag = GracefulExit()
+        os.close(their_write)
+        flag.finish()
+        print("set after finish", signal.set_wakeup_fd(-1), flush=True)
+    """)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.splitlines() == ["set after finish -1"]
+
+
 _EXIT_SCRIPT = """
 import atexit, os, signal, sys, threading, time
 from recipes.checkpointing import GracefulExit

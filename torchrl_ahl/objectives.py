@@ -211,7 +211,8 @@ def summarise_diagnostics(
         return out
     count = counted.sum().clamp_min(1).to(target.dtype)
     out = dict(values)
-    out.update(zip(names, (stacked.sum(-1) / count).unbind(0), strict=True))
+    # over every batch dimension: a (time, batch) sample reduces to scalars too
+    out.update(zip(names, (stacked.flatten(1).sum(-1) / count).unbind(0), strict=True))
     if valid is None:
         out["nonfinite_target_fraction"] = nonfinite.mean()
     else:
@@ -239,7 +240,7 @@ def _summarise_all(
         out["nonfinite_target_fraction"] = torch.zeros_like(target)
         return out
     out = dict(values)
-    out.update(zip(names, stacked.mean(-1).unbind(0), strict=True))
+    out.update(zip(names, stacked.flatten(1).mean(-1).unbind(0), strict=True))
     out["nonfinite_target_fraction"] = target.new_zeros(())
     return out
 
