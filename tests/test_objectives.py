@@ -25,6 +25,7 @@ from torchrl_ahl import (
     AHLGaussianSACLoss,
     AHLGaussianTD3Loss,
     CategoricalQValueActor,
+    DySELSupport,
     FixedSupport,
     RewardRangeSupport,
     SupportDecoder,
@@ -639,21 +640,45 @@ class LogitsRecordingSupport(FixedSupport):
         self.__dict__["logits"] = logits.clone()
 
 
+def _member_logits(loss, data):
+    critic, params = loss.qvalue_network, loss.qvalue_network_params
+    members = []
+    for i in range(params.shape[0]):
+        with torch.no_grad(), params[i].to_module(critic):
+            members.append(critic(data.clone())["state_action_value_logits"])
+    return members
+
+
 @pytest.mark.parametrize("algo", ["sac", "td3"])
-def test_the_support_reads_the_first_critics_logits(algo):
-    # the ensemble's logits are (critics, batch, bins); a support that uses logits gets those
-    # of member 0, computed here with its own parameters, and not another member's
+def test_the_support_reads_the_ensembles_mean_log_probabilities(algo):
+    # the ensemble's logits are (critics, batch, bins); a support that reads logits gets the
+    # members' mean log-probabilities, each member computed here with its own parameters
     support = LogitsRecordingSupport(-5.0, 5.0, BINS)
     loss = LOSSES[algo](support)
     data = _data()
     _call(loss, data)
-    critic, params = loss.qvalue_network, loss.qvalue_network_params
-    members = []
-    for i in range(2):
-        with torch.no_grad(), params[i].to_module(critic):
-            members.append(critic(data.clone())["state_action_value_logits"])
-    torch.testing.assert_close(support.logits, members[0])
-    assert not torch.allclose(support.logits, members[1])
+    members = _member_logits(loss, data)
+    assert not torch.allclose(members[0], members[1])
+    expected = (members[0].log_softmax(-1) + members[1].log_softmax(-1)) / 2
+    torch.testing.assert_close(support.logits, expected)
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_dysels_critic_term_is_the_mean_of_the_members_terms(algo):
+    """DySEL's critic gradient from what the loss hands it is the mean of the gradients it
+    takes from each member's own logits (the critic term is linear in the log-probabilities,
+    and blind to the per-row constant that the log-softmax of their mean adds)."""
+    support = LogitsRecordingSupport(-5.0, 5.0, BINS)
+    loss = LOSSES[algo](support)
+    data = _data(reward_scale=3.0)
+    _call(loss, data)
+    members = _member_logits(loss, data)
+    target = torch.randn(B) * 4.0
+    dysel = DySELSupport(-5.0, 5.0, BINS)
+    handed = dysel.support_grad(target, support.logits)[0][1]
+    each = [dysel.support_grad(target, member)[0][1] for member in members]
+    assert not torch.allclose(each[0], each[1])
+    torch.testing.assert_close(handed, (each[0] + each[1]) / 2, rtol=1e-5, atol=1e-7)
 
 
 def _keyed_loss(algo, support, logits_key):

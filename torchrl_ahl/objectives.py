@@ -471,12 +471,21 @@ class _CategoricalCriticMixin(DiagnosticsSwitch):
     def _ensemble_critic_loss(
         self, tensordict: TensorDictBase, logits: Tensor, target: Tensor, weights: Tensor | None
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        """The critic loss of SAC and TD3: update the support on the ``target`` (with the first
-        critic's logits, for the strategies that use them: DySEL), then the cross-entropy of the
-        ``(num_critics, batch, num_bins)`` ``logits``, summed over the critics and reduced with
-        the priority ``weights``. Returns the loss and the diagnostics."""
+        """The critic loss of SAC and TD3: update the support on the ``target`` (with the
+        ensemble's logits for the strategies that read them: DySEL), then the cross-entropy of
+        the ``(num_critics, batch, num_bins)`` ``logits``, summed over the critics and reduced
+        with the priority ``weights``. Returns the loss and the diagnostics.
+
+        A logits-reading support gets the members' mean log-probabilities as its logits: its
+        critic term is then the ensemble's mean cross-entropy, whose gradient with respect to the
+        interval is the mean of the members' (the log-softmax it takes of them shifts each row
+        by a constant, to which that gradient is blind: the encoding's derivatives sum to 0).
+        It read the first member's alone before 2026-12-24."""
         valid = loss_mask(self, tensordict, target)
-        self.support.update(target, self._support_rewards(tensordict), logits=logits[0], mask=valid)
+        ensemble = None
+        if self.support.uses_logits:
+            ensemble = torch.log_softmax(logits.detach(), dim=-1).mean(0)
+        self.support.update(target, self._support_rewards(tensordict), logits=ensemble, mask=valid)
         loss, diagnostics = self._cross_entropy(logits, target, valid)
         loss = self._reduce_loss(loss.sum(0), tensordict=tensordict, weights=weights)
         return loss, diagnostics

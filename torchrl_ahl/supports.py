@@ -1536,8 +1536,9 @@ class DySELSupport(IntervalSupport):
       penalty by the factor ``1 / w``: ``alpha`` (default 0.01) weighs one bin of width
       against the cross-entropy;
     - ``CE`` needs the critic's logits: losses pass them to :meth:`Support.update`
-      (``logits=``); called without them (synthetic streams) the objective is the width
-      penalty and the constraint alone;
+      (``logits=``; SAC's and TD3's the ensemble's mean log-probabilities, which make ``CE``
+      the members' mean cross-entropy); called without them (synthetic streams) the objective
+      is the width penalty and the constraint alone;
     - far targets: the truncated mass of a target many sigmas outside is 1 with a vanishing
       gradient, so in the constraint's gradient a target further than ``grad_sigmas`` (default
       1) sigmas outside counts as if it were that far; the CE gradient of a target beyond the
