@@ -160,6 +160,7 @@ class GracefulExit:
         # taken, never given back, by whoever starts the watchdog first (a non-blocking
         # acquire: a signal handler that waited for it could wait on its own thread)
         self._watchdog_started = threading.Lock()
+        self._watchdog_armed = threading.Event()  # set once the token's taker has armed it
         self._dump_armed = False
         self._wakeup: tuple[int, int] | None = None  # the pipe the watcher reads (_watch_signals)
         self._previous_wakeup = -1
@@ -201,11 +202,18 @@ class GracefulExit:
             return
         self._wakeup = (read, write)
         _WATCHING.add(self)
-        threading.Thread(target=self._watch_signals, args=(read,), daemon=True).start()
+        # the watcher passes every byte on to the descriptor set before, through a copy of its
+        # own: should its owner close it meanwhile, the number may be reused by another file
+        forward = -1
+        if self._previous_wakeup >= 0:
+            try:
+                forward = os.dup(self._previous_wakeup)
+            except OSError:
+                pass
+        threading.Thread(target=self._watch_signals, args=(read, forward), daemon=True).start()
 
-    def _watch_signals(self, read: int) -> None:
+    def _watch_signals(self, read: int, forward: int) -> None:
         ours = {int(sig) for sig in self._previous}
-        forward = self._previous_wakeup
         try:
             stopped = False
             while not stopped:
@@ -224,15 +232,20 @@ class GracefulExit:
             pass
         finally:
             os.close(read)
+            if forward >= 0:
+                os.close(forward)
 
     def _caught_elsewhere(self, signum: int) -> None:
         """The watcher's share of :meth:`_handle`: only where nothing has started the watchdog
         yet (the main thread's handler has not run), so that the bytes of a signal the main
         thread handled change nothing (not ``signum`` of a later signal, not ``requested`` that
         the loop's error path reset)."""
-        if self._start_watchdog():
-            self.requested = True
+        if not self._watchdog_started.acquire(blocking=False):
+            return
+        self.requested = True
+        if self.signum is None:  # the main thread's handler, if it ran meanwhile, has the say
             self.signum = signum
+        self._arm_watchdog()
 
     def _stop_watcher(self) -> None:
         """Give the wakeup descriptor back and end the watcher (a zero byte: no signal's)."""
@@ -249,11 +262,18 @@ class GracefulExit:
         os.close(write)
 
     def _forget_watcher_after_fork(self) -> None:
-        """In a forked child: the pipe is the parent's, and the child's signals written into it
-        would reach the parent's watcher (a worker terminated at shutdown made the parent stop as
-        if signalled). The child gets the previous descriptor back and closes its copies."""
+        """In a forked child, which is not the run: the pipe is the parent's, and the child's
+        signals written into it would reach the parent's watcher (a worker terminated at
+        shutdown made the parent stop as if signalled). The child gets the previous descriptor
+        and the previous handlers back (so that ``terminate()`` ends a forked worker again),
+        and closes its copies of the pipe."""
         if self._wakeup is None:
             return
+        for sig, handler in self._previous.items():
+            try:
+                signal.signal(sig, handler)
+            except (TypeError, ValueError, OSError):  # a handler Python cannot set back
+                pass
         _restore_wakeup(self._previous_wakeup)
         for fd in self._wakeup:
             try:
@@ -275,15 +295,16 @@ class GracefulExit:
         return signal.Signals(self.signum).name if self.signum is not None else ""
 
     def _handle(self, signum, frame) -> None:
-        """Python's handler, in the main thread: the last signal caught is the one handed on."""
-        self._start_watchdog()
+        """Python's handler, in the main thread: the last signal caught is the one handed on
+        (set before the watchdog starts: a signal handled inside this one has the last say)."""
         self.requested = True
         self.signum = signum
+        if self._watchdog_started.acquire(blocking=False):
+            self._arm_watchdog()
 
-    def _start_watchdog(self) -> bool:
-        """Start :meth:`_stuck`'s timer, once: whether this call started it."""
-        if not self._watchdog_started.acquire(blocking=False):
-            return False
+    def _arm_watchdog(self) -> None:
+        """Start :meth:`_stuck`'s timer and the traceback dump; called once, by the taker of
+        the token."""
         timer = threading.Timer(self.grace_s, self._stuck)
         timer.daemon = True
         timer.start()
@@ -295,7 +316,8 @@ class GracefulExit:
             self._dump_armed = True
         except (AttributeError, OSError, ValueError):  # no stderr with a file descriptor
             pass
-        return True
+        finally:
+            self._watchdog_armed.set()
 
     def _stuck(self) -> None:
         """The run has not finished ``grace_s`` after the signal. A worker killed by the same
@@ -359,8 +381,10 @@ class GracefulExit:
         default handler (which would have ended the process), end it now with status 0, the
         checkpoint written: a sweep on Hydra's basic launcher stops there instead of starting
         its next job (one signal per job had to stop it)."""
-        # from here no watchdog starts: the watcher's late bytes of a handled signal included
-        self._watchdog_started.acquire(blocking=False)
+        # from here no watchdog starts: the watcher's late bytes of a handled signal included;
+        # one that was started is waited for (briefly), so that its dump is cancelled below
+        if not self._watchdog_started.acquire(blocking=False):
+            self._watchdog_armed.wait(1.0)
         previous = self._previous.get(self.signum)
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)

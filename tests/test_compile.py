@@ -138,6 +138,7 @@ C51_BREAKS = pytest.mark.xfail(
 CASES = [
     *(("dqn", name) for name in SUPPORTS),
     *((algo, name) for algo in ("sac", "td3") for name in ("adaptive", "two_sided")),
+    ("sac", "dysel"),  # the ensemble's mean log-probabilities handed to the support
     ("dqn", None),
     pytest.param("c51", None, marks=C51_BREAKS),
 ]

@@ -873,3 +873,15 @@ def test_a_two_dimensional_batch_reduces_to_the_flat_batchs_diagnostics(algo, ho
         assert square[key].shape == (), key
         torch.testing.assert_close(square[key], flat[key], rtol=1e-6, atol=1e-7, msg=key)
     assert 0 < flat["out_of_range_fraction"] < 1
+
+
+def test_half_precision_logits_reach_the_support_as_float32_log_probabilities():
+    """The ensemble's log-probabilities are taken in at least float32, as the support reads
+    logits: averaged in bfloat16 they put DySEL's critic gradient about 6% off."""
+    support = LogitsRecordingSupport(-5.0, 5.0, BINS)
+    loss = LOSSES["sac"](support)
+    logits = (torch.randn(2, B, BINS) * 3).to(torch.bfloat16)
+    loss._ensemble_critic_loss(_data(), logits, torch.randn(B), None)
+    assert support.logits.dtype == torch.float32
+    expected = torch.log_softmax(logits.float(), -1).mean(0)
+    assert torch.equal(support.logits, expected)

@@ -1740,17 +1740,21 @@ def test_a_forked_childs_signal_does_not_reach_the_parents_run():
         flag = GracefulExit()
         child = os.fork()
         if child == 0:
-            os.kill(os.getpid(), signal.SIGTERM)  # the child's inherited handler takes it
+            os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.5)
             os._exit(0)
-        os.waitpid(child, 0)
+        _, status = os.waitpid(child, 0)
         time.sleep(0.5)
+        print("child ended by", signal.Signals(os.WTERMSIG(status)).name
+              if os.WIFSIGNALED(status) else os.WEXITSTATUS(status), flush=True)
         print("parent requested", flag.requested, flush=True)
         flag.finish()
         print("finished", flush=True)
     """)
     assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.splitlines() == ["parent requested False", "finished"]
+    # the child has the default handler back: SIGTERM ends it, as terminate() should
+    assert result.stdout.splitlines() == [
+        "child ended by SIGTERM", "parent requested False", "finished"]
 
 
 def test_a_second_signal_while_the_first_is_handled_does_not_hang():
@@ -1779,8 +1783,34 @@ def test_a_second_signal_while_the_first_is_handled_does_not_hang():
     """)
     assert result.returncode == 0, result.stderr[-2000:]
     lines = [line for line in result.stdout.splitlines() if "stopping" not in line]
-    assert lines[0] in ("handled True SIGTERM", "handled True SIGUSR2")
+    assert lines[0] == "handled True SIGUSR2"  # the last one caught is the one handed on
     assert lines[1] == "exit 0"
+
+
+def test_a_wakeup_descriptor_closed_and_reused_meanwhile_gets_no_signal_bytes(tmp_path):
+    """The watcher passes signal bytes on to the descriptor set before the run through a copy
+    of its own: when the owner closes it during the run and a file opened later reuses its
+    number, the file gets nothing. In a child process."""
+    result = _flag_script(f"""
+        theirs, their_write = os.pipe()
+        os.set_blocking(their_write, False)
+        signal.set_wakeup_fd(their_write)
+        flag = GracefulExit()
+        os.close(their_write)
+        reused = os.open({str(tmp_path / "file")!r}, os.O_WRONLY | os.O_CREAT)
+        print("reused", reused == their_write, flush=True)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.5)
+        print("forwarded", list(os.read(theirs, 64)), flush=True)
+        try:
+            flag.finish()
+        except SystemExit:
+            pass
+        os.close(reused)
+    """)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.splitlines()[:2] == ["reused True", f"forwarded [{int(signal.SIGTERM)}]"]
+    assert (tmp_path / "file").read_bytes() == b""
 
 
 def test_a_wakeup_descriptor_closed_meanwhile_is_not_set_back():

@@ -483,8 +483,9 @@ class _CategoricalCriticMixin(DiagnosticsSwitch):
         It read the first member's alone before 2026-12-24."""
         valid = loss_mask(self, tensordict, target)
         ensemble = None
-        if self.support.uses_logits:
-            ensemble = torch.log_softmax(logits.detach(), dim=-1).mean(0)
+        if self.support.uses_logits:  # in at least float32, as the support reads logits
+            work = logits.dtype if logits.dtype in (torch.float32, torch.float64) else torch.float32
+            ensemble = torch.log_softmax(logits.detach().to(work), dim=-1).mean(0)
         self.support.update(target, self._support_rewards(tensordict), logits=ensemble, mask=valid)
         loss, diagnostics = self._cross_entropy(logits, target, valid)
         loss = self._reduce_loss(loss.sum(0), tensordict=tensordict, weights=weights)
