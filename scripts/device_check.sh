@@ -3,8 +3,8 @@
 # Here first: `bash scripts/device_kit.sh` (the wheels its image lacks, into .whl/). Then, with
 # the device tool (check its status first; a task may have no machine):
 #   run(command="bash scripts/device_check.sh", carry=[".whl"], timeout_s=570)
-# or one phase per call: `bash scripts/device_check.sh tests` (about 3 minutes) and
-# `bash scripts/device_check.sh throughput` (about 5). Everything it prints is also written under
+# or one phase per call: `bash scripts/device_check.sh tests` (at most 4 minutes) and
+# `bash scripts/device_check.sh throughput` (at most 5): together within one call's 10 minutes. Everything it prints is also written under
 # $OUT (versions.txt, cuda_tests.log, throughput_cuda.md), which the tool brings back.
 #
 # The machine's image has its own PyTorch (2.11 when last read, Python 3.12), not this
@@ -39,18 +39,19 @@ cuda_tests=(
   "tests/test_recipes.py::test_a_gpu_run_evaluates_its_policy_in_a_cpu_environment"
   "tests/test_rewards.py::test_statistics_on_the_gpu_take_batches_stored_on_the_cpu"
   "tests/test_recipe_throughput.py::test_the_gpu_line_times_every_mode_on_cuda"
-  "tests/test_compile.py"
 )
 # END CUDA TESTS
 if [ "$phase" != throughput ]; then
   # -rs: a skip says why (no CUDA: the checks did not run)
-  timeout 300 python3 -m pytest -q -p no:cacheprovider -rs "${cuda_tests[@]}" 2>&1 \
+  # (the CPU suite, torch.compile's included, is CI's: this is what only a GPU can run; four
+  # workers, the CUDA graphs captured and compiled side by side on the one GPU)
+  timeout 240 python3 -m pytest -q -p no:cacheprovider -rs -n 4 "${cuda_tests[@]}" 2>&1 \
     | tee "$OUT/cuda_tests.log" || status=1
 fi
 if [ "$phase" != tests ]; then
   # the README's GPU line, cut to SAC and four losses so that it fits one call: eager,
   # compiled and CUDA graphs, interleaved rounds
-  timeout 330 python3 benchmarks/recipe_throughput.py --device cuda --algos sac \
+  timeout 300 python3 benchmarks/recipe_throughput.py --device cuda --algos sac \
     --losses mse,hl_gauss,ahl_gauss,two_sided --rounds 3 --frames 1000 --warmup 2 2>&1 \
     | tee "$OUT/throughput_cuda.md" || status=1
 fi
