@@ -1664,6 +1664,13 @@ def test_a_loop_stuck_waiting_for_a_batch_after_a_signal_is_checkpointed_by_the_
     assert time.monotonic() - start < 60
 
 
+def _flag_script(body: str) -> subprocess.CompletedProcess:
+    script = "import os, signal, sys, threading, time\nfrom recipes.checkpointing import " \
+             "GracefulExit\n" + textwrap.dedent(body)
+    return subprocess.run([PYTHON, "-c", script], cwd=ROOT, env=ENV, capture_output=True,
+                          text=True, timeout=60)
+
+
 def test_a_signal_the_kernel_hands_to_another_thread_still_reaches_the_watchdog():
     """The kernel hands a signal sent to the process to any thread that does not block it, and
     Python runs its handler only in the main thread, at its next bytecode: a main thread blocked
@@ -1672,10 +1679,8 @@ def test_a_signal_the_kernel_hands_to_another_thread_still_reaches_the_watchdog(
     hung 300 s so, its handler never run). Here the main thread blocks SIGTERM, so that another
     thread must take it, and then blocks in a pipe read for good: ``grace_s`` later the
     watchdog writes the checkpoint and ends the process with 0. In a child process."""
-    script = textwrap.dedent("""
-        import os, signal, threading, time
-        from recipes.checkpointing import GracefulExit
-
+    start = time.monotonic()
+    result = _flag_script("""
         flag = GracefulExit()
         flag.grace_s = 1.0
         flag.checkpoint = lambda: print("checkpointed", flush=True)
@@ -1688,9 +1693,6 @@ def test_a_signal_the_kernel_hands_to_another_thread_still_reaches_the_watchdog(
         os.read(read, 1)  # blocked for good, as on the acknowledgement of dead workers
         print("the read returned", flush=True)
     """)
-    start = time.monotonic()
-    result = subprocess.run([PYTHON, "-c", script], cwd=ROOT, env=ENV, capture_output=True,
-                            text=True, timeout=60)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "checkpointed" in result.stdout and "returned" not in result.stdout
     assert "the collector did not return 1 s after the signal" in result.stdout
@@ -1701,10 +1703,7 @@ def test_the_signal_watcher_passes_signals_on_and_gives_the_wakeup_descriptor_ba
     """The watcher reads :func:`signal.set_wakeup_fd`'s descriptor, which the process has one
     of: a descriptor set before (an event loop's) still gets every signal's byte while the run
     holds it, and is set again by :meth:`GracefulExit.finish`. In a child process."""
-    script = textwrap.dedent("""
-        import os, signal, time
-        from recipes.checkpointing import GracefulExit
-
+    result = _flag_script("""
         theirs, their_write = os.pipe()
         os.set_blocking(their_write, False)
         signal.set_wakeup_fd(their_write)
@@ -1717,18 +1716,9 @@ def test_the_signal_watcher_passes_signals_on_and_gives_the_wakeup_descriptor_ba
         flag.finish()
         print("given back", signal.set_wakeup_fd(-1) == their_write, flush=True)
     """)
-    result = subprocess.run([PYTHON, "-c", script], cwd=ROOT, env=ENV, capture_output=True,
-                            text=True, timeout=60)
     assert result.returncode == 0, result.stderr[-2000:]
     lines = result.stdout.splitlines()
     assert lines[:3] == ["requested True", f"forwarded [{int(signal.SIGTERM)}]", "given back True"]
-
-
-def _flag_script(body: str) -> subprocess.CompletedProcess:
-    script = "import os, signal, sys, threading, time\nfrom recipes.checkpointing import " \
-             "GracefulExit\n" + textwrap.dedent(body)
-    return subprocess.run([PYTHON, "-c", script], cwd=ROOT, env=ENV, capture_output=True,
-                          text=True, timeout=60)
 
 
 def test_a_forked_childs_signal_does_not_reach_the_parents_run():

@@ -185,63 +185,51 @@ def summarise_diagnostics(
     leave targets out (the same values in 6 or 7 operator calls instead of 19).
     """
     target = target.detach()
-    if valid is None and _on_host(target) and target.numel() > 0:
-        if finite is None or bool(finite.all()):
-            return _summarise_all(values, per_target, target, reduction)
-    if finite is None:
-        finite = torch.ones_like(target, dtype=torch.bool)
-    counted = finite if valid is None else finite & valid
-    nonfinite = (~finite if valid is None else valid & ~finite).to(target.dtype)
-    values = {
-        **values,
-        "target_min": torch.where(counted, target, float("inf")).min(),
-        "target_max": torch.where(counted, target, -float("inf")).max(),
-    }
+    # every target counts: the selects that leave targets out are the identity (and a masked
+    # sum over its count the mean), so they are skipped; known without a sync only from the
+    # caller (finite=None) or, eagerly on the CPU, where a sync costs nothing
+    everyone = (
+        valid is None
+        and target.numel() > 0
+        and (finite is None or (_on_host(target) and bool(finite.all())))
+    )
+    if everyone:
+        low, high = torch.aminmax(target)
+    else:
+        if finite is None:
+            finite = torch.ones_like(target, dtype=torch.bool)
+        counted = finite if valid is None else finite & valid
+        nonfinite = (~finite if valid is None else valid & ~finite).to(target.dtype)
+        low = torch.where(counted, target, float("inf")).min()
+        high = torch.where(counted, target, -float("inf")).max()
+    values = {**values, "target_min": low, "target_max": high}
     if not per_target:  # MSE's losses: the target range only
         if reduction == "none":
             return {k: v.expand(target.shape) for k, v in values.items()}
         return values
     # one (k, batch) tensor for the k per-target diagnostics: one select and one sum, not k
     names = list(per_target)
-    stacked = torch.where(counted, torch.stack([per_target[k] for k in names]), 0.0)
+    stacked = torch.stack([per_target[k] for k in names])
+    if not everyone:
+        stacked = torch.where(counted, stacked, 0.0)
     if reduction == "none":
         out = {k: v.expand(target.shape) for k, v in values.items()}
         out.update(zip(names, stacked.unbind(0), strict=True))
-        out["nonfinite_target_fraction"] = nonfinite
+        out["nonfinite_target_fraction"] = torch.zeros_like(target) if everyone else nonfinite
         return out
-    count = counted.sum().clamp_min(1).to(target.dtype)
     out = dict(values)
     # over every batch dimension: a (time, batch) sample reduces to scalars too
-    out.update(zip(names, (stacked.flatten(1).sum(-1) / count).unbind(0), strict=True))
+    stacked = stacked.flatten(1)
+    if everyone:
+        out.update(zip(names, stacked.mean(-1).unbind(0), strict=True))
+        out["nonfinite_target_fraction"] = target.new_zeros(())
+        return out
+    count = counted.sum().clamp_min(1).to(target.dtype)
+    out.update(zip(names, (stacked.sum(-1) / count).unbind(0), strict=True))
     if valid is None:
         out["nonfinite_target_fraction"] = nonfinite.mean()
     else:
         out["nonfinite_target_fraction"] = nonfinite.sum() / valid.sum().clamp_min(1)
-    return out
-
-
-def _summarise_all(
-    values: dict[str, Tensor], per_target: dict[str, Tensor], target: Tensor, reduction: str
-) -> dict[str, Tensor]:
-    """:func:`summarise_diagnostics` of a non-empty batch in which every target counts: the
-    same entries without selecting the targets that count (a ``where`` that keeps every one is
-    the identity, and their masked sum over their count is the mean)."""
-    low, high = torch.aminmax(target)
-    values = {**values, "target_min": low, "target_max": high}
-    if not per_target:
-        if reduction == "none":
-            return {k: v.expand(target.shape) for k, v in values.items()}
-        return values
-    names = list(per_target)
-    stacked = torch.stack([per_target[k] for k in names])
-    if reduction == "none":
-        out = {k: v.expand(target.shape) for k, v in values.items()}
-        out.update(zip(names, stacked.unbind(0), strict=True))
-        out["nonfinite_target_fraction"] = torch.zeros_like(target)
-        return out
-    out = dict(values)
-    out.update(zip(names, stacked.flatten(1).mean(-1).unbind(0), strict=True))
-    out["nonfinite_target_fraction"] = target.new_zeros(())
     return out
 
 
@@ -442,18 +430,16 @@ class _CategoricalCriticMixin(DiagnosticsSwitch):
         so it neither trains the critic nor poisons its gradients.
         """
         target = target.detach()
-        if _on_host(target) and bool(F._all_finite(target)):
-            # eagerly on the CPU a host sync costs nothing: a batch of finite targets (the
-            # usual one) has nothing to mask
-            finite, safe_target = None, target
-            probs = self.support.encode(target)
-            loss = -(probs * torch.log_softmax(logits, dim=-1)).sum(-1)
-        else:
+        # eagerly on the CPU a host sync costs nothing: a batch of finite targets (the usual
+        # one) has nothing to mask (finite=None: summarise_diagnostics knows it too)
+        finite, safe_target = None, target
+        if not (_on_host(target) and bool(F._all_finite(target))):
             finite = F._finite(target)
             # 0 where not finite: where(finite, target, 0) in one op
             safe_target = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0)
-            probs = self.support.encode(safe_target)
-            loss = -(probs * torch.log_softmax(logits, dim=-1)).sum(-1)
+        probs = self.support.encode(safe_target)
+        loss = -(probs * torch.log_softmax(logits, dim=-1)).sum(-1)
+        if finite is not None:
             loss = torch.where(finite, loss, torch.zeros_like(loss))
         if not self.log_diagnostics:
             return loss, {}
@@ -484,8 +470,8 @@ class _CategoricalCriticMixin(DiagnosticsSwitch):
         valid = loss_mask(self, tensordict, target)
         ensemble = None
         if self.support.uses_logits:  # in at least float32, as the support reads logits
-            work = logits.dtype if logits.dtype in (torch.float32, torch.float64) else torch.float32
-            ensemble = torch.log_softmax(logits.detach().to(work), dim=-1).mean(0)
+            work = logits.detach().to(F._compute_dtype(logits))
+            ensemble = torch.log_softmax(work, dim=-1).mean(0)
         self.support.update(target, self._support_rewards(tensordict), logits=ensemble, mask=valid)
         loss, diagnostics = self._cross_entropy(logits, target, valid)
         loss = self._reduce_loss(loss.sum(0), tensordict=tensordict, weights=weights)

@@ -328,8 +328,7 @@ class Support(nn.Module):
             )
         # in at least float32, as the interval is kept: half-precision centres round a value
         # of 1000.74 to 1000 (bfloat16) and overflow beyond 65504 (float16)
-        # (a Python test, not torch.promote_types: that is an operator call, on the hot path)
-        dtype = logits.dtype if logits.dtype in (torch.float32, torch.float64) else torch.float32
+        dtype = F._compute_dtype(logits)  # no operator call for float32 and float64
         return self._from_space(F.expected_value(logits.to(dtype), self.centres.to(dtype)))
 
     def projection_error(self, target: Tensor) -> Tensor:
