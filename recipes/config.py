@@ -26,6 +26,7 @@ ANY_CRITIC_LOSSES = (
     "reward_norm",
     "running_stats",
     "simba_v2",
+    "brc",
 )
 LOSSES: dict[str, tuple[str, ...]] = {
     "dqn": (*ANY_CRITIC_LOSSES, "c51"),  # C51's atoms need one distribution per discrete action
@@ -113,11 +114,11 @@ def check_schedules(cfg: DictConfig, algo: str) -> None:
                 f"sac.scale_lb={value} must be a finite number > 0 (the policy's smallest "
                 "standard deviation before the tanh; the default is 1e-4, TorchRL's sota SAC's 0.1)"
             )
-    if cfg.loss.name == "simba_v2" and cfg.loss.support.get("symlog", False):
+    if cfg.loss.get("reward_scaling") is not None and cfg.loss.support.get("symlog", False):
         raise ValueError(
-            "loss.support.symlog=true does not go with loss=simba_v2: its reward scaling keeps "
-            "returns within loss.support.v_max in raw units, which a symlog support reads in "
-            "symlog units (v_max=5 would span +-147); use symlog with loss=two_hot or a "
+            f"loss.support.symlog=true does not go with loss={cfg.loss.name}: its reward scaling "
+            "keeps returns within loss.support.v_max in raw units, which a symlog support reads "
+            "in symlog units (v_max=5 would span +-147); use symlog with loss=two_hot or a "
             "learned support"
         )
     if cfg.loss.name == "c51":

@@ -8,7 +8,7 @@ and Atari.
 
 Losses (``loss=``, the list is ``recipes.config.LOSSES["dqn"]``): mse (TorchRL's DQNLoss, as
 MSEDQNLoss), hl_gauss, ahl_gauss, two_sided, dysel, two_hot, target_scaled, reward_range,
-reward_norm, running_stats, simba_v2, c51 (TorchRL's DistributionalDQNLoss, as C51DQNLoss).
+reward_norm, running_stats, simba_v2, brc, c51 (TorchRL's DistributionalDQNLoss, as C51DQNLoss).
 """
 
 from __future__ import annotations

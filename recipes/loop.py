@@ -45,7 +45,7 @@ from recipes.logs import (
 )
 from recipes.replay import make_replay_buffer
 from torchrl_ahl.objectives import DiagnosticsSwitch
-from torchrl_ahl.rewards import SimbaV2RewardScaling
+from torchrl_ahl.rewards import RewardScaling
 
 
 @dataclass
@@ -150,7 +150,7 @@ def learn(
     n: int,
     updates: int,
     device: torch.device,
-    reward_scaling: SimbaV2RewardScaling | None = None,
+    reward_scaling: RewardScaling | None = None,
     diagnostics: bool | None = None,
 ) -> tuple[TensorDictBase | None, int]:
     """``n`` updates on samples of ``buffer`` moved to ``device`` (their rewards divided by
@@ -167,6 +167,7 @@ def learn(
             agent.loss.log_diagnostics = diagnostics and i == n - 1
         sample = buffer.sample().to(device, non_blocking=True)
         if reward_scaling is not None:
+            reward_scaling.track(agent.loss)  # BRC's scale reads SAC's temperature
             sample = reward_scaling(sample)
         loss_td = agent.update(sample, updates)
         updates += 1
@@ -176,18 +177,18 @@ def learn(
     return loss_td, updates
 
 
-def make_reward_scaling(cfg: DictConfig, device: torch.device) -> SimbaV2RewardScaling | None:
-    """The reward transform of ``cfg.loss.reward_scaling`` (Hydra's ``instantiate``; e.g.
-    ``loss=simba_v2``), for the collector's ``num_envs x num_workers`` environments, or
-    ``None``."""
+def make_reward_scaling(cfg: DictConfig, device: torch.device) -> RewardScaling | None:
+    """The reward transform of ``cfg.loss.reward_scaling`` (Hydra's ``instantiate``;
+    ``loss=simba_v2`` and ``loss=brc``), for the collector's ``num_envs x num_workers``
+    environments, or ``None``."""
     spec = cfg.loss.get("reward_scaling")
     if spec is None:
         return None
     envs = int(cfg.collector.get("num_envs", 1)) * int(cfg.collector.num_workers)
     scaling = instantiate(spec, num_envs=envs)
-    if not isinstance(scaling, SimbaV2RewardScaling):
+    if not isinstance(scaling, RewardScaling):
         raise TypeError(
-            f"loss.reward_scaling must build a torchrl_ahl.rewards.SimbaV2RewardScaling, got "
+            f"loss.reward_scaling must build a torchrl_ahl.rewards.RewardScaling, got "
             f"{type(scaling).__name__}"
         )
     return scaling.to(device)
@@ -262,11 +263,9 @@ def _train(cfg: DictConfig, algo: str, build: Builder) -> dict[str, float]:
                     f"{latest} holds no reward-scaling statistics, but loss={cfg.loss.name} "
                     f"scales rewards: resume it with the loss it was trained with"
                 )
-            # the collector starts new episodes: no return is running, and the number of
-            # environments may have changed (collector.num_workers)
-            saved = dict(state["reward_scaling"])
-            saved["running_return"] = torch.zeros_like(reward_scaling.running_return)
-            reward_scaling.load_state_dict(saved)
+            # the collector starts new episodes, and the number of environments may have
+            # changed (collector.num_workers)
+            reward_scaling.load_statistics(state["reward_scaling"])
         frames, updates = state["frames"], state["updates"]
         saved = state.get("stateful", {})
         for name, obj in agent.stateful.items():

@@ -8,7 +8,7 @@ DMControl and Pendulum.
 
 Losses (``loss=``, the list is ``recipes.config.LOSSES["sac"]``): mse (TorchRL's SACLoss, as
 MSESACLoss), hl_gauss, ahl_gauss, two_sided, dysel, two_hot, target_scaled, reward_range,
-reward_norm, running_stats, simba_v2. The actor, the critics and the
+reward_norm, running_stats, simba_v2, brc. The actor, the critics and the
 temperature have an Adam each (as TorchRL's ``sota-implementations/sac``), each with its own
 gradient clipping (``optim.max_grad_norm``).
 """

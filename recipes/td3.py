@@ -7,7 +7,7 @@ DMControl and Pendulum.
 
 Losses (``loss=``, the list is ``recipes.config.LOSSES["td3"]``): mse (TorchRL's TD3Loss, as
 MSETD3Loss), hl_gauss, ahl_gauss, two_sided, dysel, two_hot, target_scaled, reward_range,
-reward_norm, running_stats, simba_v2. As in Fujimoto et al. 2018, the critics
+reward_norm, running_stats, simba_v2, brc. As in Fujimoto et al. 2018, the critics
 are updated at every step, the actor and then the target networks every ``td3.policy_delay``
 steps, and the noises (``td3.policy_noise``, ``td3.noise_clip``, ``td3.exploration_noise``) are
 fractions of the largest action.

@@ -289,6 +289,8 @@ INVALID = [
     ("sac", "sac.scale_lb=0", "sac.scale_lb=0 must be a finite number > 0"),
     ("sac", "loss=simba_v2 loss.support.symlog=true",
      "loss.support.symlog=true does not go with loss=simba_v2"),
+    ("dqn", "loss=brc loss.support.symlog=true",
+     "loss.support.symlog=true does not go with loss=brc"),
     ("sac", "sac.scale_lb=inf", "sac.scale_lb=inf must be a finite number > 0"),
 
 ]
@@ -474,13 +476,34 @@ def test_c51s_atoms_are_checked_before_any_environment(overrides, message, tmp_p
     assert not (tmp_path / "run.json").exists()
 
 
-def test_simba_v2_resumes_with_another_number_of_workers(tmp_path):
-    """The scaling's running return has one entry per environment; a resume may change
-    collector.num_workers (it crashed loading a size-1 running return into a size-2 one)."""
-    first = train(tiny("sac", tmp_path, "loss=simba_v2"), "sac", sac.build)
-    longer = tiny("sac", tmp_path, "loss=simba_v2", "collector.num_workers=5",
+@pytest.mark.parametrize("loss", ["simba_v2", "brc"])
+def test_reward_scaling_resumes_with_another_number_of_workers(loss, tmp_path):
+    """SimbaV2's running return has one entry per environment, BRC one trajectory in progress
+    per environment; a resume may change collector.num_workers (SimbaV2 crashed loading a
+    size-1 running return into a size-2 one)."""
+    first = train(tiny("sac", tmp_path, f"loss={loss}"), "sac", sac.build)
+    longer = tiny("sac", tmp_path, f"loss={loss}", "collector.num_workers=5",
                   "collector.total_frames=300")
     assert train(longer, "sac", sac.build)["frames"] == 300 > first["frames"]
+
+
+def test_brc_reads_sacs_temperature_and_target_entropy_through_the_recipe(tmp_path):
+    """``loss=brc`` in the SAC recipe: ``learn`` hands the loss to the normalisation before
+    every update, so the checkpoint's statistics hold the loss's target entropy (Pendulum: one
+    action, -1) and the temperature alpha of the last update, one Adam step before the saved
+    log_alpha (Kingma & Ba 2015, section 2.1: a step is at most lr (1 - beta1) / sqrt(1 -
+    beta2) in magnitude, 3.16 lr at the default betas); G comes from Pendulum's
+    finished 200-step trajectories (rewards in [-16.3, 0], so 0 < G <= 16.3 / (1 - gamma))."""
+    cfg = tiny("sac", tmp_path, "loss=brc", "collector.total_frames=400")
+    train(cfg, "sac", sac.build)
+    latest = (tmp_path / "checkpoints" / "latest").read_text().strip()
+    state = torch.load(tmp_path / "checkpoints" / latest / "state.pt", weights_only=False)
+    stats, log_alpha = state["reward_scaling"], state["loss"]["log_alpha"]
+    assert stats["target_entropy"].item() == -1.0
+    step = cfg.optim.lr * (1 - 0.9) / (1 - 0.999) ** 0.5
+    assert 0 < abs(stats["temperature"].log().item() - log_alpha.item()) <= step * (1 + 1e-6)
+    largest = max(stats["return_max"].item(), abs(stats["return_min"].item()))
+    assert 0 < largest <= 16.3 / (1 - cfg.optim.gamma)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

@@ -1,6 +1,10 @@
-"""SimbaV2's reward scaling against an independent computation of its statistics: the running
-discounted return by a plain loop, its variance from raw moments (not the parallel merge the
-transform uses), the divisor's two branches, episode resets, resumption, and the recipe path."""
+"""The reward scalings against independent computations of their statistics.
+
+SimbaV2's: the running discounted return by a plain loop, its variance from raw moments (not
+the parallel merge the transform uses), the divisor's two branches, episode resets, resumption.
+BRC's: every finished trajectory's returns from the closed-form discounted sums (not the
+backward recursion the transform uses), truncation's bootstrap, the entropy term, the unscaled
+start, and resumption."""
 
 from __future__ import annotations
 
@@ -10,15 +14,19 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_ahl.rewards import SimbaV2RewardScaling
+from torchrl_ahl.rewards import BRCReturnNormalization, SimbaV2RewardScaling
 
 
-def batch(reward, done) -> TensorDict:
+def batch(reward, done, truncated=None) -> TensorDict:
+    """A collected batch; with ``truncated``, also ``terminated = done & ~truncated``."""
     reward = torch.as_tensor(reward, dtype=torch.float32)
     done = torch.as_tensor(done, dtype=torch.bool)
-    return TensorDict(
-        {"next": {"reward": reward.unsqueeze(-1), "done": done.unsqueeze(-1)}}, reward.shape
-    )
+    entries = {"reward": reward.unsqueeze(-1), "done": done.unsqueeze(-1)}
+    if truncated is not None:
+        truncated = torch.as_tensor(truncated, dtype=torch.bool)
+        entries["truncated"] = truncated.unsqueeze(-1)
+        entries["terminated"] = (done & ~truncated).unsqueeze(-1)
+    return TensorDict({"next": entries}, reward.shape)
 
 
 def expected_statistics(rewards, dones, gamma):
@@ -163,3 +171,151 @@ def test_statistics_on_the_gpu_take_batches_stored_on_the_cpu():
     assert scaling.scale.item() == pytest.approx(cpu.scale.item())
     out = scaling(data.to("cuda"))
     torch.testing.assert_close(out["next", "reward"].cpu(), cpu(data)["next", "reward"])
+
+
+# BRC's return normalisation
+
+
+def closed_form_returns(rewards: np.ndarray, gamma: float, truncated: bool) -> np.ndarray:
+    """``v_i = sum_{k >= i} gamma^(k - i) r_k + gamma^(n - i) b`` for every step ``i`` of one
+    trajectory of ``n`` rewards, ``b = mean(r) / (1 - gamma)`` where truncated, else 0."""
+    n = rewards.size
+    tail = rewards.mean() / (1 - gamma) if truncated else 0.0
+    powers = gamma ** np.arange(n)
+    return np.array(
+        [(powers[: n - i] * rewards[i:]).sum() + gamma ** (n - i) * tail for i in range(n)]
+    )
+
+
+def largest_finished_return(rewards, dones, truncs, gamma) -> float:
+    """G, the largest |v_i| over every trajectory that ended (the last unfinished one of each
+    environment left out)."""
+    largest = -np.inf
+    for env in range(rewards.shape[0]):
+        start = 0
+        for t in np.flatnonzero(dones[env]):
+            values = closed_form_returns(rewards[env, start : t + 1], gamma, truncs[env, t])
+            largest = max(largest, np.abs(values).max())
+            start = t + 1
+    return largest
+
+
+@pytest.mark.parametrize("envs,chunks", [(1, 1), (1, 7), (3, 4)])
+def test_brc_scale_is_the_largest_finished_return_over_v_max(envs, chunks):
+    """Random rewards of both signs, episodes ending by termination or truncation, the stream
+    cut into batches (trajectories span several): G from the closed-form sums."""
+    rng = np.random.default_rng(100 + envs * 10 + chunks)
+    steps, gamma = 120, 0.9
+    rewards = rng.normal(0.3, 2.0, size=(envs, steps)).astype(np.float32).astype(np.float64)
+    dones = rng.random((envs, steps)) < 0.06
+    truncs = dones & (rng.random((envs, steps)) < 0.5)
+    norm = BRCReturnNormalization(gamma=gamma, v_max=10.0, num_envs=envs)
+    for part in np.array_split(np.arange(steps), chunks):
+        b = batch(rewards[:, part], dones[:, part], truncs[:, part])
+        norm.observe(b if envs > 1 else b.reshape(-1))
+    expected = largest_finished_return(rewards, dones, truncs, gamma)
+    assert np.isfinite(expected) and truncs.any() and (dones & ~truncs).any()
+    assert norm.scale.item() == pytest.approx(expected / 10.0, rel=1e-9)
+
+
+def test_brc_bootstraps_a_truncated_trajectory_with_its_mean_reward():
+    """Rewards 1, 3 (mean 2), gamma 0.5: truncated, v_1 = 3 + 0.5 * 2 / 0.5 = 5 and
+    v_0 = 1 + 0.5 * 5 = 3.5; terminated, v = 3, 2.5. A step both terminated and truncated is a
+    termination, and without a truncated entry every end is."""
+    cases = {
+        "truncated": (batch([1.0, 3.0], [False, True], [False, True]), 5.0),
+        "terminated": (batch([1.0, 3.0], [False, True], [False, False]), 3.0),
+        "no truncated entry": (batch([1.0, 3.0], [False, True]), 3.0),
+    }
+    both = batch([1.0, 3.0], [False, True])
+    both["next", "truncated"] = torch.tensor([[False], [True]])
+    both["next", "terminated"] = torch.tensor([[False], [True]])
+    cases["terminated and truncated"] = (both, 3.0)
+    for name, (data, largest) in cases.items():
+        norm = BRCReturnNormalization(gamma=0.5, v_max=1.0)
+        norm.observe(data)
+        assert norm.scale.item() == pytest.approx(largest), name
+
+
+def test_brc_reads_the_magnitude_of_negative_returns():
+    norm = BRCReturnNormalization(gamma=0.0, v_max=2.0)  # v_i = r_i
+    norm.observe(batch([-6.0, -1.0, -3.0], [False, False, True]))
+    assert norm.scale.item() == 3.0  # |-6| / 2
+
+
+class _Temperature(torch.nn.Module):
+    """What :meth:`BRCReturnNormalization.track` reads of a TorchRL SACLoss."""
+
+    def __init__(self, alpha: float, target_entropy: float) -> None:
+        super().__init__()
+        self.log_alpha = torch.nn.Parameter(torch.tensor(alpha).log())
+        self.register_buffer("target_entropy", torch.tensor(target_entropy))
+
+
+def test_brc_adds_half_of_sacs_entropy_bonus_and_nothing_without_a_temperature():
+    """G = 8 (gamma 0.5: rewards 4, 2, 8 give v = 7, 6, 8); alpha 0.2, target entropy -3:
+    (8 + 0.2 * 3 / (2 * 0.5)) / 10 = 0.86. A loss without log_alpha (DQN, TD3): 0.8."""
+    data = batch([4.0, 2.0, 8.0], [False, False, True])
+    norm = BRCReturnNormalization(gamma=0.5, v_max=10.0)
+    norm.observe(data)
+    norm.track(torch.nn.Linear(1, 1))
+    assert norm.scale.item() == pytest.approx(0.8)
+    norm.track(_Temperature(0.2, -3.0))
+    assert norm.scale.item() == pytest.approx(0.86)
+    torch.testing.assert_close(norm(data)["next", "reward"], data["next", "reward"] / 0.86)
+
+
+def test_brc_passes_rewards_unscaled_until_a_positive_scale_exists():
+    """No trajectory finished (the reference divides by infinity), every finished return 0
+    (it divides by 0), or a positive target entropy pulling the scale below 0: scale 1."""
+    norm = BRCReturnNormalization(gamma=0.9, v_max=10.0)
+    norm.observe(batch([5.0, 5.0], [False, False]))  # a trajectory in progress only
+    assert norm.scale.item() == 1.0
+    zeros = BRCReturnNormalization(gamma=0.9, v_max=10.0)
+    zeros.observe(batch([0.0, 0.0], [False, True]))
+    assert zeros.scale.item() == 1.0
+    positive = BRCReturnNormalization(gamma=0.5, v_max=10.0)
+    positive.observe(batch([1.0], [True]))
+    positive.track(_Temperature(1.0, 5.0))  # (1 - 5) / 10 < 0
+    assert positive.scale.item() == 1.0
+
+
+def test_brc_leaves_nonfinite_returns_out():
+    """gamma 0.5, rewards 2, inf, 3: v = inf, inf, 3, so G = 3 (the finite one)."""
+    norm = BRCReturnNormalization(gamma=0.5, v_max=1.0)
+    norm.observe(batch([2.0, float("inf"), 3.0], [False, False, True]))
+    assert norm.scale.item() == 3.0
+
+
+def test_brc_resumes_its_statistics_with_another_number_of_environments():
+    """``state_dict`` carries G and the temperature; ``load_statistics`` takes them into a
+    transform of other ``num_envs`` and starts new trajectories (a resumed collector does)."""
+    a = BRCReturnNormalization(gamma=0.5, v_max=1.0, num_envs=2)
+    a.observe(batch([[4.0, 1.0], [2.0, 9.0]], [[True, False], [False, False]]))
+    a.track(_Temperature(0.5, -1.0))
+    b = BRCReturnNormalization(gamma=0.5, v_max=1.0, num_envs=3)
+    b.load_statistics(a.state_dict())
+    assert b.scale.item() == a.scale.item() == pytest.approx(4.0 + 0.5 * 1.0 / 1.0)
+    # env 0's unfinished reward 1.0 of a, and env 1's 2.0, 9.0, are not carried over
+    b.observe(batch([[1.0], [100.0], [0.0]], [[True], [False], [False]]))
+    assert b.scale.item() == pytest.approx(4.5)
+
+
+@pytest.mark.parametrize("cls", [SimbaV2RewardScaling, BRCReturnNormalization])
+@pytest.mark.parametrize("kwargs,message", [
+    ({"gamma": 1.0}, "gamma"),
+    ({"gamma": 0.9, "v_max": -1.0}, "v_max"),
+    ({"gamma": 0.9, "num_envs": True}, "num_envs"),
+])
+def test_both_scalings_refuse_bad_arguments_by_name(cls, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        cls(**kwargs)
+
+
+def test_brc_refuses_a_truncated_entry_of_another_shape_before_observing():
+    norm = BRCReturnNormalization(gamma=0.5)
+    data = batch([1.0, 2.0], [False, True])
+    data["next", "truncated"] = torch.zeros(2, 3, dtype=torch.bool)
+    with pytest.raises(ValueError, match=r"one truncated per transition: \('next', 'truncated'\)"):
+        norm.observe(data)
+    assert norm.return_max.item() == -np.inf

@@ -2,10 +2,16 @@
 
 The other way to remove the range choice: keep the categorical critic's interval fixed and
 divide the rewards by a running scale, so that the values land inside it whatever the task's
-reward units.
+reward units. Two published schemes, one interface (:class:`RewardScaling`):
+
+- :class:`SimbaV2RewardScaling` (Lee et al. 2025): the spread of a running discounted return;
+- :class:`BRCReturnNormalization` (Nauman et al. 2025): the largest discounted return of the
+  finished trajectories.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from tensordict import TensorDictBase
@@ -14,10 +20,140 @@ from torchrl.envs import Transform
 
 from torchrl_ahl.supports import _check_positive, _check_unit_interval
 
-__all__ = ["SimbaV2RewardScaling"]
+__all__ = ["BRCReturnNormalization", "RewardScaling", "SimbaV2RewardScaling"]
 
 
-class SimbaV2RewardScaling(Transform):
+class RewardScaling(Transform):
+    """A running divisor of the rewards sampled for an update, for a critic on a fixed support.
+
+    Collected data is stored unscaled; the statistics move only through :meth:`observe`,
+    called with each collected batch (time on the last batch dimension, one leading index per
+    environment), and the division by :attr:`scale` happens when the transform is applied to a
+    sampled batch: as a replay buffer's ``transform=``, or called on the sample. Evaluation
+    returns are unaffected. The statistics are buffers: the transform's ``state_dict`` resumes
+    them, and :meth:`load_statistics` resumes them with another number of environments.
+
+    Subclasses define :attr:`scale` and :meth:`_observe`, and may read the loss in
+    :meth:`track`.
+
+    Args:
+        gamma: the discount of the returns, in [0, 1).
+        v_max: the upper end of the critic's fixed support, > 0.
+        num_envs: environments of the collected batches (their leading batch size), >= 1.
+        in_keys: the reward entries divided (default ``("next", "reward")``).
+    """
+
+    #: the buffers that belong to the environments' current episodes (one entry per
+    #: environment): :meth:`load_statistics` starts them afresh
+    episode_buffers: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        gamma: float,
+        v_max: float,
+        *,
+        num_envs: int = 1,
+        in_keys: list | None = None,
+    ) -> None:
+        self.gamma = _check_unit_interval("gamma", gamma, low_open=False, high_open=True)
+        self.v_max = _check_positive("v_max", v_max)
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        keys = [("next", "reward")] if in_keys is None else list(in_keys)
+        super().__init__(in_keys=keys, out_keys=keys)
+        self.num_envs = num_envs
+
+    @property
+    def scale(self) -> Tensor:
+        """The current divisor of the rewards (a 0-d tensor)."""
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def observe(self, batch: TensorDictBase) -> None:
+        """Move the statistics through a collected batch.
+
+        ``batch`` has shape ``(T,)`` for one environment or ``(*envs, T)``, time last, with
+        ``("next", "reward")`` and ``("next", "done")`` (and, where a subclass reads them,
+        ``("next", "terminated")`` and ``("next", "truncated")``).
+
+        Raises:
+            KeyError: naming the reward or done entry the batch lacks.
+            ValueError: when the batch's environments are not ``num_envs``, or its rewards or
+                dones are not one per transition.
+        """
+        entries = {"reward": self.in_keys[0], "done": ("next", "done")}
+        found = {name: batch.get(key, None) for name, key in entries.items()}
+        for name, value in found.items():
+            if value is None:
+                raise KeyError(
+                    f"{type(self).__name__}.observe needs the batch's {entries[name]!r} entry "
+                    f"(batch keys: {sorted(map(str, batch.keys(True, True)))[:8]})"
+                )
+        for name in ("terminated", "truncated"):
+            entries[name] = ("next", name)
+        optional = {name: batch.get(entries[name], None) for name in ("terminated", "truncated")}
+        for name, value in {**found, **optional}.items():
+            if value is not None and value.numel() != batch.numel():
+                raise ValueError(
+                    f"{type(self).__name__}.observe needs one {name} per transition: "
+                    f"{entries[name]!r} has shape {tuple(value.shape)} for a batch of size "
+                    f"{tuple(batch.batch_size)} (a scalar entry has a trailing 1)"
+                )
+        steps = batch.batch_size[-1] if batch.batch_dims else 1
+        if steps == 0:
+            return
+        envs = batch.numel() // steps
+        if envs != self.num_envs:
+            raise ValueError(
+                f"the batch holds {envs} environments (batch size {tuple(batch.batch_size)}, time "
+                f"last) but the transform was built with num_envs={self.num_envs}"
+            )
+
+        def rows(value: Tensor | None) -> Tensor | None:
+            return None if value is None else value.reshape(envs, steps)
+
+        self._observe(
+            rows(found["reward"]).to(torch.float64),
+            rows(found["done"]).bool(),
+            rows(optional["terminated"]),
+            rows(optional["truncated"]),
+        )
+
+    def _observe(
+        self, reward: Tensor, done: Tensor, terminated: Tensor | None, truncated: Tensor | None
+    ) -> None:
+        """The statistics' update: every entry of shape ``(num_envs, T)``, on the batch's
+        device; ``terminated`` and ``truncated`` are ``None`` where the batch lacks them."""
+        raise NotImplementedError
+
+    def track(self, loss: torch.nn.Module) -> None:
+        """Read what :attr:`scale` needs from the loss, before a sampled batch is scaled
+        (the recipes call it before every update). Nothing by default."""
+
+    def load_statistics(self, state: dict[str, Tensor]) -> None:
+        """Load a ``state_dict`` saved by a run that may have had another number of
+        environments: the statistics resume, the episodes in progress start afresh (a resumed
+        collector starts new episodes)."""
+        state = dict(state)
+        for name in self.episode_buffers:
+            state[name] = torch.zeros_like(getattr(self, name))
+        self.load_state_dict(state)
+
+    def _apply_transform(self, reward: Tensor) -> Tensor:
+        return reward / self.scale.to(reward.device, reward.dtype)
+
+    def _inv_apply_transform(self, reward: Tensor) -> Tensor:
+        return reward  # stored unscaled
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The batch with its rewards divided by :attr:`scale` (a new tensordict)."""
+        return self._call(tensordict.copy())
+
+    def extra_repr(self) -> str:
+        return f"gamma={self.gamma}, v_max={self.v_max}, num_envs={self.num_envs}"
+
+
+class SimbaV2RewardScaling(RewardScaling):
     """SimbaV2's reward scaling (Lee et al. 2025, "Hyperspherical Normalization for Scalable
     Deep Reinforcement Learning", Section 4 and their ``RewardNormalizer``).
 
@@ -30,13 +166,8 @@ class SimbaV2RewardScaling(Transform):
         ``scale = max(sqrt(Var[G] + 1e-8), G_max / v_max)``,
 
     so a critic on the fixed support ``[-v_max, v_max]`` (SimbaV2: ``[-5, 5]``) sees returns
-    of unit spread whose largest magnitude fits inside the support.
-
-    Collected data is stored unscaled; the statistics move only through :meth:`observe`,
-    called with each collected batch (time on the last batch dimension, one leading index per
-    environment), and the division happens when the transform is applied to a sampled batch:
-    as a replay buffer's ``transform=``, or called on the sample. Evaluation returns are
-    unaffected. The statistics are buffers: the transform's ``state_dict`` resumes them.
+    of unit spread whose largest magnitude fits inside the support. Non-finite rewards are
+    skipped. See :class:`RewardScaling` for how it is fed and applied.
 
     Args:
         gamma: the discount of the running return, in [0, 1).
@@ -57,6 +188,8 @@ class SimbaV2RewardScaling(Transform):
         2.6666667461395264
     """
 
+    episode_buffers = ("running_return",)
+
     def __init__(
         self,
         gamma: float,
@@ -65,13 +198,7 @@ class SimbaV2RewardScaling(Transform):
         num_envs: int = 1,
         in_keys: list | None = None,
     ) -> None:
-        self.gamma = _check_unit_interval("gamma", gamma, low_open=False, high_open=True)
-        self.v_max = _check_positive("v_max", v_max)
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-        keys = [("next", "reward")] if in_keys is None else list(in_keys)
-        super().__init__(in_keys=keys, out_keys=keys)
-        self.num_envs = num_envs
+        super().__init__(gamma, v_max, num_envs=num_envs, in_keys=in_keys)
         self.register_buffer("running_return", torch.zeros(num_envs, dtype=torch.float64))
         self.register_buffer("return_mean", torch.zeros((), dtype=torch.float64))
         self.register_buffer("return_var", torch.ones((), dtype=torch.float64))
@@ -83,52 +210,17 @@ class SimbaV2RewardScaling(Transform):
         """The current divisor of the rewards, ``max(sqrt(Var[G] + 1e-8), G_max / v_max)``."""
         return torch.maximum((self.return_var + 1e-8).sqrt(), self.return_max / self.v_max)
 
-    @torch.no_grad()
-    def observe(self, batch: TensorDictBase) -> None:
-        """Advance every environment's running return through a collected batch and merge the
-        returns into the statistics.
-
-        ``batch`` has shape ``(T,)`` for one environment or ``(*envs, T)``, time last, with
-        ``("next", "reward")`` and ``("next", "done")``; non-finite rewards are skipped.
-
-        Raises:
-            KeyError: naming the reward or done entry the batch lacks.
-            ValueError: when the batch's environments are not ``num_envs``, or its rewards or
-                dones are not one per transition.
-        """
-        entries = {"reward": self.in_keys[0], "done": ("next", "done")}
-        found = {name: batch.get(key, None) for name, key in entries.items()}
-        for name, value in found.items():
-            if value is None:
-                raise KeyError(
-                    f"{type(self).__name__}.observe needs the batch's {entries[name]!r} entry "
-                    f"(batch keys: {sorted(map(str, batch.keys(True, True)))[:8]})"
-                )
-            if value.numel() != batch.numel():
-                raise ValueError(
-                    f"{type(self).__name__}.observe needs one {name} per transition: "
-                    f"{entries[name]!r} has shape {tuple(value.shape)} for a batch of size "
-                    f"{tuple(batch.batch_size)} (a scalar reward has a trailing 1)"
-                )
-        reward, done = found["reward"], found["done"]
-        steps = batch.batch_size[-1] if batch.batch_dims else 1
-        if steps == 0:
-            return
-        envs = batch.numel() // steps
-        if envs != self.num_envs:
-            raise ValueError(
-                f"the batch holds {envs} environments (batch size {tuple(batch.batch_size)}, time "
-                f"last) but the transform was built with num_envs={self.num_envs}"
-            )
+    def _observe(
+        self, reward: Tensor, done: Tensor, terminated: Tensor | None, truncated: Tensor | None
+    ) -> None:
         # on the statistics' device (collected batches are stored on the CPU)
         device = self.running_return.device
-        reward = reward.reshape(envs, steps).to(device, torch.float64)
-        done = done.reshape(envs, steps).to(device)
+        reward, done = reward.to(device), done.to(device)
         finite = torch.isfinite(reward)
         reward = torch.where(finite, reward, 0.0)
         g = self.running_return.clone()
         returns = []
-        for t in range(steps):
+        for t in range(reward.shape[-1]):
             # SimbaV2's order (and gymnasium's NormalizeReward's): the done of the same
             # transition as r_t clears the return before r_t is added, so a terminal step's
             # return is its reward alone
@@ -152,15 +244,125 @@ class SimbaV2RewardScaling(Transform):
         self.return_var.copy_(m2 / total)
         self.count.copy_(total)
 
-    def _apply_transform(self, reward: Tensor) -> Tensor:
-        return reward / self.scale.to(reward.device, reward.dtype)
 
-    def _inv_apply_transform(self, reward: Tensor) -> Tensor:
-        return reward  # stored unscaled
+class BRCReturnNormalization(RewardScaling):
+    """BRC's return normalisation (Nauman et al. 2025, "Bigger, Regularized, Categorical:
+    High-Capacity Value Functions are Efficient Multi-Task Learners", and their
+    ``RewardNormalizer``).
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The batch with its rewards divided by :attr:`scale` (a new tensordict)."""
-        return self._call(tensordict.copy())
+    When a trajectory ends, the discounted return from each of its steps is computed backwards,
+    ``v_i = r_i + gamma v_{i+1}``, from ``v_n = 0`` where it terminated and from
+    ``v_n = mean(r) / (1 - gamma)`` where it was truncated (its mean reward for the rest of an
+    effective horizon). ``G`` is the largest ``|v_i|`` of all finished trajectories. A reward
+    sampled for an update is divided by
 
-    def extra_repr(self) -> str:
-        return f"gamma={self.gamma}, v_max={self.v_max}, num_envs={self.num_envs}"
+        ``scale = (G - alpha * target_entropy / (2 (1 - gamma))) / v_max``,
+
+    so that the largest return seen, plus half of the entropy bonus a SAC critic adds at
+    ``alpha`` (``target_entropy`` is negative for a continuous action), fits inside the
+    critic's fixed support ``[-v_max, v_max]`` (BRC: ``[-10, 10]``). ``alpha`` and
+    ``target_entropy`` come from the loss (:meth:`track`: a TorchRL ``SACLoss``'s
+    ``log_alpha`` and ``target_entropy``); they are 0 for a loss without a temperature (DQN,
+    TD3), where the scale is ``G / v_max``.
+
+    One statistic serves every environment (they run the same task; BRC keeps one per task of
+    its multi-task runs). Where the reference is silent or undefined:
+
+    - until a trajectory has ended, or while the scale is not positive (every finished return
+      0, or a positive ``target_entropy``), rewards pass unscaled (scale 1); the reference
+      divides by infinity before the first trajectory ends, and by 0 after all-zero returns;
+    - a step both terminated and truncated counts as terminated (nothing to bootstrap);
+      without a ``("next", "truncated")`` entry every end is a termination;
+    - non-finite returns are left out of ``G``;
+    - the episodes in progress are not saved: a resumed run (:meth:`load_statistics`) starts
+      new ones, as its collector does.
+
+    Args:
+        gamma: the discount of the returns, in [0, 1) (the critic's).
+        v_max: the upper end of the critic's fixed support, > 0 (BRC: 10).
+        num_envs: environments of the collected batches (their leading batch size), >= 1.
+        in_keys: the reward entries divided (default ``("next", "reward")``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> norm = BRCReturnNormalization(gamma=0.5, v_max=10.0)
+        >>> done = torch.tensor([False, False, True]).unsqueeze(-1)
+        >>> batch = TensorDict({"next": {"reward": torch.tensor([[4.0], [2.0], [8.0]]),
+        ...     "done": done, "terminated": done}}, [3])
+        >>> norm.observe(batch)   # v = 8, 2 + 4 = 6, 4 + 3 = 7: G = 8
+        >>> norm.scale.item()
+        0.8
+    """
+
+    def __init__(
+        self,
+        gamma: float,
+        v_max: float = 10.0,
+        *,
+        num_envs: int = 1,
+        in_keys: list | None = None,
+    ) -> None:
+        super().__init__(gamma, v_max, num_envs=num_envs, in_keys=in_keys)
+        self.register_buffer("return_min", torch.full((), math.inf, dtype=torch.float64))
+        self.register_buffer("return_max", torch.full((), -math.inf, dtype=torch.float64))
+        self.register_buffer("temperature", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("target_entropy", torch.zeros((), dtype=torch.float64))
+        # each environment's rewards since its trajectory began (CPU, float64)
+        self._pending: list[list[Tensor]] = [[] for _ in range(num_envs)]
+
+    @property
+    def scale(self) -> Tensor:
+        """The current divisor of the rewards: ``(G - alpha * target_entropy / (2 (1 -
+        gamma))) / v_max``, or 1 where that is not a positive finite number."""
+        largest = torch.maximum(self.return_max, self.return_min.abs())
+        bonus = self.temperature * self.target_entropy / (2 * (1 - self.gamma))
+        scale = (largest - bonus) / self.v_max
+        return torch.where(torch.isfinite(scale) & (scale > 0), scale, 1.0)
+
+    def track(self, loss: torch.nn.Module) -> None:
+        """Take ``alpha = exp(log_alpha)`` and ``target_entropy`` from a SAC loss (TorchRL's
+        ``SACLoss`` and its subclasses); a loss without ``log_alpha`` leaves them 0."""
+        log_alpha = getattr(loss, "log_alpha", None)
+        if log_alpha is None:
+            return
+        with torch.no_grad():
+            self.temperature.copy_(log_alpha.detach().exp())
+            self.target_entropy.copy_(torch.as_tensor(loss.target_entropy))
+
+    def _observe(
+        self, reward: Tensor, done: Tensor, terminated: Tensor | None, truncated: Tensor | None
+    ) -> None:
+        reward, done = reward.cpu(), done.cpu()
+        bootstrap = torch.zeros_like(done) if truncated is None else truncated.cpu().bool()
+        if terminated is not None:
+            bootstrap &= ~terminated.cpu().bool()
+        for env, ends in enumerate(done):
+            start = 0
+            for t in ends.nonzero().flatten().tolist():
+                pieces = [*self._pending[env], reward[env, start : t + 1]]
+                self._pending[env] = []
+                self._finish(torch.cat(pieces), bool(bootstrap[env, t]))
+                start = t + 1
+            if start < reward.shape[-1]:
+                self._pending[env].append(reward[env, start:])
+
+    def _finish(self, rewards: Tensor, truncated: bool) -> None:
+        """Fold one finished trajectory's returns into ``G``."""
+        following = rewards.mean().item() / (1 - self.gamma) if truncated else 0.0
+        values = []
+        for r in reversed(rewards.tolist()):
+            following = r + self.gamma * following
+            values.append(following)
+        values = torch.tensor(values, dtype=torch.float64)
+        values = values[torch.isfinite(values)]
+        if values.numel():
+            low, high = torch.aminmax(values)
+            self.return_min.clamp_(max=low.to(self.return_min.device))
+            self.return_max.clamp_(min=high.to(self.return_max.device))
+
+    def load_statistics(self, state: dict[str, Tensor]) -> None:
+        """See :meth:`RewardScaling.load_statistics`; the trajectories in progress are
+        dropped."""
+        super().load_statistics(state)
+        self._pending = [[] for _ in range(self.num_envs)]
