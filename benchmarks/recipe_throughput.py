@@ -50,7 +50,7 @@ from recipes.loop import (  # noqa: E402
     switches_diagnostics,
 )
 from recipes.replay import make_replay_buffer  # noqa: E402
-from torchrl_ahl.rewards import RewardScaling  # noqa: E402
+from torchrl_ahl.rewards import RunningRewardScaling  # noqa: E402
 
 BUILDERS = {"dqn": dqn.build, "sac": sac.build, "td3": td3.build}
 LOSS_CHOICES = ("mse", "hl_gauss", "ahl_gauss", "two_sided", "dysel")
@@ -75,7 +75,7 @@ class Pipeline:
     device: torch.device
     batch_size: int
     frames_per_batch: int
-    reward_scaling: RewardScaling | None = None
+    reward_scaling: RunningRewardScaling | None = None
     #: updates before the CUDA graphs are captured, which warming up must pass
     capture_after: int = 0
     #: ``learn``'s ``diagnostics``: off in eager steps, as ``train`` runs the updates no log
@@ -95,6 +95,8 @@ class Pipeline:
         for _ in range(batches):
             batch = next(self._batches)
             if self.reward_scaling is not None:  # loss=simba_v2 or brc, as train() does
+                # (train() also waits for reward_scaling.ready; the benchmark times updates
+                # from the first batch, at scale 1 until then)
                 self.reward_scaling.observe(batch)
             batch = batch.reshape(-1)
             frames += batch.numel()

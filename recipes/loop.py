@@ -45,7 +45,7 @@ from recipes.logs import (
 )
 from recipes.replay import make_replay_buffer
 from torchrl_ahl.objectives import DiagnosticsSwitch
-from torchrl_ahl.rewards import RewardScaling
+from torchrl_ahl.rewards import RunningRewardScaling
 
 
 @dataclass
@@ -150,7 +150,7 @@ def learn(
     n: int,
     updates: int,
     device: torch.device,
-    reward_scaling: RewardScaling | None = None,
+    reward_scaling: RunningRewardScaling | None = None,
     diagnostics: bool | None = None,
 ) -> tuple[TensorDictBase | None, int]:
     """``n`` updates on samples of ``buffer`` moved to ``device`` (their rewards divided by
@@ -177,7 +177,7 @@ def learn(
     return loss_td, updates
 
 
-def make_reward_scaling(cfg: DictConfig, device: torch.device) -> RewardScaling | None:
+def make_reward_scaling(cfg: DictConfig, device: torch.device) -> RunningRewardScaling | None:
     """The reward transform of ``cfg.loss.reward_scaling`` (Hydra's ``instantiate``;
     ``loss=simba_v2`` and ``loss=brc``), for the collector's ``num_envs x num_workers``
     environments, or ``None``."""
@@ -186,10 +186,10 @@ def make_reward_scaling(cfg: DictConfig, device: torch.device) -> RewardScaling 
         return None
     envs = int(cfg.collector.get("num_envs", 1)) * int(cfg.collector.num_workers)
     scaling = instantiate(spec, num_envs=envs)
-    if not isinstance(scaling, RewardScaling):
+    if not isinstance(scaling, RunningRewardScaling):
         raise TypeError(
-            f"loss.reward_scaling must build a torchrl_ahl.rewards.RewardScaling, got "
-            f"{type(scaling).__name__}"
+            f"loss.reward_scaling must build a torchrl_ahl.rewards.RunningRewardScaling "
+            f"(SimbaV2RewardScaling, BRCReturnNormalization), got {type(scaling).__name__}"
         )
     return scaling.to(device)
 
@@ -401,7 +401,13 @@ def _loop(
         frames += batch.numel()
         buffer.extend(batch)
         recent_returns += episode_returns(batch)
-        learned = frames >= init_random_frames and len(buffer) >= cfg.optim.batch_size
+        # a reward scaling not yet ready (BRC's before any trajectory has ended) has no scale
+        # to learn with
+        learned = (
+            frames >= init_random_frames
+            and len(buffer) >= cfg.optim.batch_size
+            and (reward_scaling is None or reward_scaling.ready)
+        )
         done = frames >= total
         log_now = _due(frames, last_log, b.log_every) or done
         if learned:

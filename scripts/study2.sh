@@ -93,9 +93,10 @@ cartpole() {  # cartpole <scale> <tag> <overrides...>: one DQN CartPole cell, re
 }
 
 q3_cartpole() {  # one method at a time, at every scale: the learned supports and SimbaV2 (new
-  # in part two) first, then the fixed interval, the heuristics and the other baselines
+  # in part two) first, then the fixed interval, the heuristics and the other baselines; BRC's
+  # return normalisation last (added after the others had run)
   local loss scale
-  for loss in two_sided dysel simba_v2 hl_gauss target_scaled mse c51 ahl_gauss running_stats; do
+  for loss in two_sided dysel simba_v2 hl_gauss target_scaled mse c51 ahl_gauss running_stats brc; do
     for scale in 1 100 0.01; do
       cartpole "$scale" "_x$scale" "loss=$loss"
     done
@@ -114,7 +115,7 @@ q3_pendulum() {  # PENDULUM_LOSSES (a Hydra sweep list) and PENDULUM_SCALES narr
   local scale
   for scale in ${PENDULUM_SCALES:-1 100 0.01}; do
     $PY -m recipes.sac "${COMMON[@]}" "$SAC_LB" env=pendulum "env.reward_scale=$scale" "tag=_x$scale" \
-      "loss=${PENDULUM_LOSSES:-mse,hl_gauss,ahl_gauss,two_sided,dysel,target_scaled,simba_v2,running_stats}" \
+      "loss=${PENDULUM_LOSSES:-mse,hl_gauss,ahl_gauss,two_sided,dysel,target_scaled,simba_v2,running_stats,brc}" \
       "seed=$SEEDS" collector.total_frames=10000 "network.hidden=[128,128]" \
       optim.batch_size=128 env.budget.cpu.eval_every=2500 env.budget.cpu.checkpoint_every=5000 \
       logger.eval_episodes=5 hydra.sweep.dir=study2/q3

@@ -71,9 +71,15 @@ def tiny(algo: str, run_dir: Path, *overrides: str):
 CASES = [(algo, loss) for algo in ("dqn", "sac", "td3") for loss in LOSSES[algo]]
 
 
+def short_episodes(algo: str, loss: str) -> list[str]:
+    """BRC's first update waits for a trajectory to end: Pendulum's 200 steps exceed a tiny
+    SAC or TD3 budget, so those runs cut episodes at 50 steps (CartPole's end by themselves)."""
+    return ["env.max_episode_steps=50"] if loss == "brc" and algo != "dqn" else []
+
+
 @pytest.mark.parametrize("algo,loss", CASES)
 def test_every_loss_trains_and_logs(algo, loss, tmp_path):
-    cfg = tiny(algo, tmp_path, f"loss={loss}")
+    cfg = tiny(algo, tmp_path, f"loss={loss}", *short_episodes(algo, loss))
     metrics = train(cfg, algo, BUILDERS[algo])
     assert metrics["frames"] == cfg.collector.total_frames
     assert np.isfinite(metrics["eval/return"])
@@ -481,9 +487,10 @@ def test_reward_scaling_resumes_with_another_number_of_workers(loss, tmp_path):
     """SimbaV2's running return has one entry per environment, BRC one trajectory in progress
     per environment; a resume may change collector.num_workers (SimbaV2 crashed loading a
     size-1 running return into a size-2 one)."""
-    first = train(tiny("sac", tmp_path, f"loss={loss}"), "sac", sac.build)
+    short = short_episodes("sac", loss)
+    first = train(tiny("sac", tmp_path, f"loss={loss}", *short), "sac", sac.build)
     longer = tiny("sac", tmp_path, f"loss={loss}", "collector.num_workers=5",
-                  "collector.total_frames=300")
+                  "collector.total_frames=300", *short)
     assert train(longer, "sac", sac.build)["frames"] == 300 > first["frames"]
 
 
@@ -504,6 +511,20 @@ def test_brc_reads_sacs_temperature_and_target_entropy_through_the_recipe(tmp_pa
     assert 0 < abs(stats["temperature"].log().item() - log_alpha.item()) <= step * (1 + 1e-6)
     largest = max(stats["return_max"].item(), abs(stats["return_min"].item()))
     assert 0 < largest <= 16.3 / (1 - cfg.optim.gamma)
+
+
+def test_brc_makes_its_first_update_once_a_trajectory_has_ended(tmp_path):
+    """Pendulum's first trajectory ends at frame 200, in the 8th batch of 25 frames: batches 8
+    to 12 learn (5 updates each, 25 in all), where HL-Gauss learns from the 2nd batch on (once
+    50 random frames are in: 11 batches, 55 updates)."""
+    updates = {}
+    for loss in ("brc", "hl_gauss"):
+        run = tmp_path / loss
+        train(tiny("sac", run, f"loss={loss}", "collector.total_frames=300"), "sac", sac.build)
+        latest = (run / "checkpoints" / "latest").read_text().strip()
+        updates[loss] = torch.load(run / "checkpoints" / latest / "state.pt",
+                                   weights_only=False)["updates"]
+    assert updates == {"brc": 25, "hl_gauss": 55}
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

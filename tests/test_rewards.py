@@ -14,7 +14,11 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_ahl.rewards import BRCReturnNormalization, SimbaV2RewardScaling
+from torchrl_ahl.rewards import (
+    BRCReturnNormalization,
+    RunningRewardScaling,
+    SimbaV2RewardScaling,
+)
 
 
 def batch(reward, done, truncated=None) -> TensorDict:
@@ -295,10 +299,52 @@ def test_brc_resumes_its_statistics_with_another_number_of_environments():
     a.track(_Temperature(0.5, -1.0))
     b = BRCReturnNormalization(gamma=0.5, v_max=1.0, num_envs=3)
     b.load_statistics(a.state_dict())
+    assert b.ready
     assert b.scale.item() == a.scale.item() == pytest.approx(4.0 + 0.5 * 1.0 / 1.0)
-    # env 0's unfinished reward 1.0 of a, and env 1's 2.0, 9.0, are not carried over
-    b.observe(batch([[1.0], [100.0], [0.0]], [[True], [False], [False]]))
-    assert b.scale.item() == pytest.approx(4.5)
+
+
+def test_brc_load_statistics_drops_the_trajectories_in_progress():
+    """Resumed in place (the same object, as a run that reloads its checkpoint would), the
+    trajectory in progress goes: env 0's pending 100 would make G = 100.5 when it ends."""
+    norm = BRCReturnNormalization(gamma=0.5, v_max=1.0, num_envs=2)
+    norm.observe(batch([[100.0], [4.0]], [[False], [True]]))
+    norm.load_statistics(norm.state_dict())
+    norm.observe(batch([[1.0], [0.0]], [[True], [False]]))
+    assert norm.scale.item() == 4.0
+    kept = BRCReturnNormalization(gamma=0.5, v_max=1.0, num_envs=2)  # without it: 100.5
+    kept.observe(batch([[100.0], [4.0]], [[False], [True]]))
+    kept.observe(batch([[1.0], [0.0]], [[True], [False]]))
+    assert kept.scale.item() == 100.5
+
+
+def test_brc_leaves_the_observed_batch_as_collected():
+    """A step both terminated and truncated stays so in the batch the replay buffer stores."""
+    data = batch([1.0, 3.0], [False, True], [False, True])
+    data["next", "terminated"] = torch.tensor([[False], [True]])
+    before = data.clone()
+    BRCReturnNormalization(gamma=0.5).observe(data)
+    assert (data == before).all()
+
+
+def test_brc_is_ready_once_a_trajectory_has_ended():
+    norm = BRCReturnNormalization(gamma=0.5)
+    assert not norm.ready
+    norm.observe(batch([1.0, 2.0], [False, False]))
+    assert not norm.ready
+    norm.observe(batch([0.0], [True]))
+    assert norm.ready and SimbaV2RewardScaling(gamma=0.5).ready
+
+
+def test_brc_reads_the_temperature_within_sacs_bounds():
+    """TorchRL's SACLoss clamps log_alpha to [min_log_alpha, max_log_alpha] when it reads
+    alpha; an optimizer step can leave the parameter outside until then."""
+    loss = _Temperature(5.0, -1.0)
+    loss.register_buffer("min_log_alpha", torch.tensor(0.1).log())
+    loss.register_buffer("max_log_alpha", torch.tensor(2.0).log())
+    norm = BRCReturnNormalization(gamma=0.5)
+    norm.track(loss)
+    assert norm.temperature.item() == pytest.approx(2.0)
+    assert loss.log_alpha.exp().item() == pytest.approx(5.0)  # the parameter is left as it is
 
 
 @pytest.mark.parametrize("cls", [SimbaV2RewardScaling, BRCReturnNormalization])
@@ -312,6 +358,21 @@ def test_both_scalings_refuse_bad_arguments_by_name(cls, kwargs, message):
         cls(**kwargs)
 
 
+def test_the_interface_itself_is_refused_naming_its_implementations():
+    with pytest.raises(TypeError, match="SimbaV2RewardScaling or BRCReturnNormalization"):
+        RunningRewardScaling(gamma=0.9, v_max=1.0)
+
+
+def test_simba_v2_ignores_done_flags_it_does_not_read():
+    """SimbaV2 reads ("next", "done") only: a truncated entry of another shape is not its
+    business."""
+    data = batch([1.0, 2.0], [False, True])
+    data["next", "truncated"] = torch.zeros(2, 3, dtype=torch.bool)
+    scaling = SimbaV2RewardScaling(gamma=0.5)
+    scaling.observe(data)
+    assert scaling.return_max.item() == 2.0
+
+
 def test_brc_refuses_a_truncated_entry_of_another_shape_before_observing():
     norm = BRCReturnNormalization(gamma=0.5)
     data = batch([1.0, 2.0], [False, True])
@@ -319,3 +380,17 @@ def test_brc_refuses_a_truncated_entry_of_another_shape_before_observing():
     with pytest.raises(ValueError, match=r"one truncated per transition: \('next', 'truncated'\)"):
         norm.observe(data)
     assert norm.return_max.item() == -np.inf
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA: statistics on the GPU")
+def test_brc_statistics_on_the_gpu_take_batches_stored_on_the_cpu():
+    data = batch([4.0, 2.0, 8.0], [False, False, True])  # collectors store on the CPU
+    gpu = BRCReturnNormalization(gamma=0.5, v_max=10.0).to("cuda")
+    gpu.observe(data)
+    gpu.track(_Temperature(0.2, -3.0).to("cuda"))
+    cpu = BRCReturnNormalization(gamma=0.5, v_max=10.0)
+    cpu.observe(data)
+    cpu.track(_Temperature(0.2, -3.0))
+    assert gpu.scale.item() == pytest.approx(cpu.scale.item()) == pytest.approx(0.86)
+    out = gpu(data.to("cuda"))
+    torch.testing.assert_close(out["next", "reward"].cpu(), cpu(data)["next", "reward"])

@@ -2,7 +2,8 @@
 
 The other way to remove the range choice: keep the categorical critic's interval fixed and
 divide the rewards by a running scale, so that the values land inside it whatever the task's
-reward units. Two published schemes, one interface (:class:`RewardScaling`):
+reward units. Two published schemes, one interface (:class:`RunningRewardScaling`; not
+TorchRL's ``RewardScaling``, a fixed affine map of the rewards):
 
 - :class:`SimbaV2RewardScaling` (Lee et al. 2025): the spread of a running discounted return;
 - :class:`BRCReturnNormalization` (Nauman et al. 2025): the largest discounted return of the
@@ -20,10 +21,10 @@ from torchrl.envs import Transform
 
 from torchrl_ahl.supports import _check_positive, _check_unit_interval
 
-__all__ = ["BRCReturnNormalization", "RewardScaling", "SimbaV2RewardScaling"]
+__all__ = ["BRCReturnNormalization", "RunningRewardScaling", "SimbaV2RewardScaling"]
 
 
-class RewardScaling(Transform):
+class RunningRewardScaling(Transform):
     """A running divisor of the rewards sampled for an update, for a critic on a fixed support.
 
     Collected data is stored unscaled; the statistics move only through :meth:`observe`,
@@ -33,8 +34,9 @@ class RewardScaling(Transform):
     returns are unaffected. The statistics are buffers: the transform's ``state_dict`` resumes
     them, and :meth:`load_statistics` resumes them with another number of environments.
 
-    Subclasses define :attr:`scale` and :meth:`_observe`, and may read the loss in
-    :meth:`track`.
+    Subclasses define :attr:`scale` and :meth:`_observe`, may read the loss in :meth:`track`,
+    and say through :attr:`ready` whether their scale has seen enough to be used (the recipes
+    make no update before it has).
 
     Args:
         gamma: the discount of the returns, in [0, 1).
@@ -46,6 +48,8 @@ class RewardScaling(Transform):
     #: the buffers that belong to the environments' current episodes (one entry per
     #: environment): :meth:`load_statistics` starts them afresh
     episode_buffers: tuple[str, ...] = ()
+    #: the optional done flags :meth:`_observe` reads, beyond ``("next", "done")``
+    reads: tuple[str, ...] = ()
 
     def __init__(
         self,
@@ -55,6 +59,11 @@ class RewardScaling(Transform):
         num_envs: int = 1,
         in_keys: list | None = None,
     ) -> None:
+        if type(self) is RunningRewardScaling:
+            raise TypeError(
+                "RunningRewardScaling is the interface; build one of its implementations: "
+                "SimbaV2RewardScaling or BRCReturnNormalization"
+            )
         self.gamma = _check_unit_interval("gamma", gamma, low_open=False, high_open=True)
         self.v_max = _check_positive("v_max", v_max)
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
@@ -68,13 +77,19 @@ class RewardScaling(Transform):
         """The current divisor of the rewards (a 0-d tensor)."""
         raise NotImplementedError
 
+    @property
+    def ready(self) -> bool:
+        """Whether :attr:`scale` has seen what it needs (always, unless a subclass says)."""
+        return True
+
     @torch.no_grad()
     def observe(self, batch: TensorDictBase) -> None:
         """Move the statistics through a collected batch.
 
         ``batch`` has shape ``(T,)`` for one environment or ``(*envs, T)``, time last, with
         ``("next", "reward")`` and ``("next", "done")`` (and, where a subclass reads them,
-        ``("next", "terminated")`` and ``("next", "truncated")``).
+        :attr:`reads`: ``("next", "terminated")`` and ``("next", "truncated")``). The batch is
+        not modified.
 
         Raises:
             KeyError: naming the reward or done entry the batch lacks.
@@ -89,9 +104,9 @@ class RewardScaling(Transform):
                     f"{type(self).__name__}.observe needs the batch's {entries[name]!r} entry "
                     f"(batch keys: {sorted(map(str, batch.keys(True, True)))[:8]})"
                 )
-        for name in ("terminated", "truncated"):
+        for name in self.reads:
             entries[name] = ("next", name)
-        optional = {name: batch.get(entries[name], None) for name in ("terminated", "truncated")}
+        optional = {name: batch.get(entries[name], None) for name in self.reads}
         for name, value in {**found, **optional}.items():
             if value is not None and value.numel() != batch.numel():
                 raise ValueError(
@@ -115,15 +130,16 @@ class RewardScaling(Transform):
         self._observe(
             rows(found["reward"]).to(torch.float64),
             rows(found["done"]).bool(),
-            rows(optional["terminated"]),
-            rows(optional["truncated"]),
+            rows(optional.get("terminated")),
+            rows(optional.get("truncated")),
         )
 
     def _observe(
         self, reward: Tensor, done: Tensor, terminated: Tensor | None, truncated: Tensor | None
     ) -> None:
         """The statistics' update: every entry of shape ``(num_envs, T)``, on the batch's
-        device; ``terminated`` and ``truncated`` are ``None`` where the batch lacks them."""
+        device, views of the batch's (not to be written); ``terminated`` and ``truncated`` are
+        ``None`` where the batch lacks them or :attr:`reads` leaves them out."""
         raise NotImplementedError
 
     def track(self, loss: torch.nn.Module) -> None:
@@ -153,7 +169,7 @@ class RewardScaling(Transform):
         return f"gamma={self.gamma}, v_max={self.v_max}, num_envs={self.num_envs}"
 
 
-class SimbaV2RewardScaling(RewardScaling):
+class SimbaV2RewardScaling(RunningRewardScaling):
     """SimbaV2's reward scaling (Lee et al. 2025, "Hyperspherical Normalization for Scalable
     Deep Reinforcement Learning", Section 4 and their ``RewardNormalizer``).
 
@@ -167,7 +183,7 @@ class SimbaV2RewardScaling(RewardScaling):
 
     so a critic on the fixed support ``[-v_max, v_max]`` (SimbaV2: ``[-5, 5]``) sees returns
     of unit spread whose largest magnitude fits inside the support. Non-finite rewards are
-    skipped. See :class:`RewardScaling` for how it is fed and applied.
+    skipped. See :class:`RunningRewardScaling` for how it is fed and applied.
 
     Args:
         gamma: the discount of the running return, in [0, 1).
@@ -245,7 +261,7 @@ class SimbaV2RewardScaling(RewardScaling):
         self.count.copy_(total)
 
 
-class BRCReturnNormalization(RewardScaling):
+class BRCReturnNormalization(RunningRewardScaling):
     """BRC's return normalisation (Nauman et al. 2025, "Bigger, Regularized, Categorical:
     High-Capacity Value Functions are Efficient Multi-Task Learners", and their
     ``RewardNormalizer``).
@@ -266,13 +282,16 @@ class BRCReturnNormalization(RewardScaling):
     TD3), where the scale is ``G / v_max``.
 
     One statistic serves every environment (they run the same task; BRC keeps one per task of
-    its multi-task runs). Where the reference is silent or undefined:
+    its multi-task runs). Where this differs from the reference, or the reference is undefined:
 
-    - until a trajectory has ended, or while the scale is not positive (every finished return
-      0, or a positive ``target_entropy``), rewards pass unscaled (scale 1); the reference
-      divides by infinity before the first trajectory ends, and by 0 after all-zero returns;
-    - a step both terminated and truncated counts as terminated (nothing to bootstrap);
-      without a ``("next", "truncated")`` entry every end is a termination;
+    - the scale is :attr:`ready` once a trajectory has ended, and the recipes make no update
+      before (the reference trains after a fixed warm-up, then divides by infinity if no
+      trajectory has ended yet); while it is not a positive finite number (every finished
+      return 0, or a positive ``target_entropy``) rewards pass unscaled (scale 1), where the
+      reference divides by 0;
+    - a step both terminated and truncated counts as terminated, with nothing to bootstrap
+      (the reference bootstraps whenever truncated); without a ``("next", "truncated")``
+      entry every end is a termination;
     - non-finite returns are left out of ``G``;
     - the episodes in progress are not saved: a resumed run (:meth:`load_statistics`) starts
       new ones, as its collector does.
@@ -294,6 +313,8 @@ class BRCReturnNormalization(RewardScaling):
         >>> norm.scale.item()
         0.8
     """
+
+    reads = ("terminated", "truncated")
 
     def __init__(
         self,
@@ -320,49 +341,62 @@ class BRCReturnNormalization(RewardScaling):
         scale = (largest - bonus) / self.v_max
         return torch.where(torch.isfinite(scale) & (scale > 0), scale, 1.0)
 
+    @property
+    def ready(self) -> bool:
+        """Whether a trajectory has ended (``G`` exists)."""
+        return bool(self.return_max.item() >= self.return_min.item())
+
     def track(self, loss: torch.nn.Module) -> None:
-        """Take ``alpha = exp(log_alpha)`` and ``target_entropy`` from a SAC loss (TorchRL's
-        ``SACLoss`` and its subclasses); a loss without ``log_alpha`` leaves them 0."""
+        """Take ``alpha`` and ``target_entropy`` from a SAC loss (TorchRL's ``SACLoss`` and its
+        subclasses: ``exp(log_alpha)`` within its ``min_alpha``/``max_alpha``, as the loss's
+        own ``_alpha`` reads it); a loss without ``log_alpha`` (DQN, TD3) changes neither
+        (both 0 unless set before)."""
         log_alpha = getattr(loss, "log_alpha", None)
         if log_alpha is None:
             return
         with torch.no_grad():
-            self.temperature.copy_(log_alpha.detach().exp())
+            low = getattr(loss, "min_log_alpha", None)
+            high = getattr(loss, "max_log_alpha", None)
+            log_alpha = log_alpha.detach()
+            if low is not None or high is not None:
+                log_alpha = log_alpha.clamp(low, high)
+            self.temperature.copy_(log_alpha.exp())
             self.target_entropy.copy_(torch.as_tensor(loss.target_entropy))
 
     def _observe(
         self, reward: Tensor, done: Tensor, terminated: Tensor | None, truncated: Tensor | None
     ) -> None:
         reward, done = reward.cpu(), done.cpu()
+        # not in place: the flags are views of the caller's batch
         bootstrap = torch.zeros_like(done) if truncated is None else truncated.cpu().bool()
         if terminated is not None:
-            bootstrap &= ~terminated.cpu().bool()
+            bootstrap = bootstrap & ~terminated.cpu().bool()
+        low, high = math.inf, -math.inf
         for env, ends in enumerate(done):
             start = 0
             for t in ends.nonzero().flatten().tolist():
                 pieces = [*self._pending[env], reward[env, start : t + 1]]
                 self._pending[env] = []
-                self._finish(torch.cat(pieces), bool(bootstrap[env, t]))
+                for value in self._returns(torch.cat(pieces), bool(bootstrap[env, t])):
+                    low, high = min(low, value), max(high, value)
                 start = t + 1
             if start < reward.shape[-1]:
                 self._pending[env].append(reward[env, start:])
+        if high >= low:  # one copy to the statistics' device per batch
+            self.return_min.clamp_(max=low)
+            self.return_max.clamp_(min=high)
 
-    def _finish(self, rewards: Tensor, truncated: bool) -> None:
-        """Fold one finished trajectory's returns into ``G``."""
+    def _returns(self, rewards: Tensor, truncated: bool) -> list[float]:
+        """The finite discounted returns from every step of one finished trajectory."""
         following = rewards.mean().item() / (1 - self.gamma) if truncated else 0.0
         values = []
         for r in reversed(rewards.tolist()):
             following = r + self.gamma * following
             values.append(following)
-        values = torch.tensor(values, dtype=torch.float64)
-        values = values[torch.isfinite(values)]
-        if values.numel():
-            low, high = torch.aminmax(values)
-            self.return_min.clamp_(max=low.to(self.return_min.device))
-            self.return_max.clamp_(min=high.to(self.return_max.device))
+        return [v for v in values if math.isfinite(v)]
 
     def load_statistics(self, state: dict[str, Tensor]) -> None:
-        """See :meth:`RewardScaling.load_statistics`; the trajectories in progress are
+        """See :meth:`RunningRewardScaling.load_statistics`; the trajectories in progress are
         dropped."""
         super().load_statistics(state)
         self._pending = [[] for _ in range(self.num_envs)]
