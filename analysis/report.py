@@ -195,17 +195,31 @@ def _figure(n: int, height: float = 3.6):
     return fig, list(axes.flat)
 
 
+#: a panel with more labelled lines than this gets its legend beside it, in columns of at
+#: most this many: inside, a long legend covers the curves (Q3 of part two has 33 lines)
+LEGEND_INSIDE = 10
+
+
 def _finish_panel(ax, title: str, ylabel: str, legend_size: float) -> None:
     ax.set_title(title)
     ax.set_xlabel("environment frames")
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=legend_size)
+    labelled = len(ax.get_legend_handles_labels()[1])
+    if labelled > LEGEND_INSIDE:
+        legend = ax.legend(fontsize=legend_size, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                           ncol=-(-labelled // (2 * LEGEND_INSIDE)))
+        legend.set_in_layout(False)  # tight_layout spaces the panels; the save makes room
+    else:
+        ax.legend(fontsize=legend_size)
 
 
 def _save(fig, path: Path) -> None:
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    # a legend beside its panel lies outside the figure's box: "tight" grows the saved image
+    # to hold it
+    legends = [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None]
+    fig.savefig(path, dpi=110, bbox_inches="tight", bbox_extra_artists=legends)
     plt.close(fig)
 
 

@@ -496,3 +496,28 @@ def test_the_aggregate_says_how_each_task_was_normalised():
     assert d4rl == "D4RL's random and expert returns on sac/Hopper-v5"
     assert own.endswith("on sac/Swimmer-v5, dqn/Breakout.")
     assert study_report.d4rl_reference("sac/Hopper-v5") == study_report.D4RL_REFERENCE["Hopper"]
+
+
+@pytest.mark.parametrize("lines", [report.LEGEND_INSIDE, report.LEGEND_INSIDE + 1])
+def test_a_long_legend_goes_beside_its_panel_and_into_the_saved_image(lines, tmp_path):
+    """Up to LEGEND_INSIDE labelled lines the legend stays inside the panel; beyond, it lies to
+    the right of the axes (Q3's 33 lines covered the curves, and tight_layout squeezed the
+    panel to a strip), and the saved image widens to hold it."""
+    import matplotlib.image
+
+    fig, (ax,) = report._figure(1)
+    for i in range(lines):
+        ax.plot([0, 1], [i, i], label=f"method {i}")
+    report._finish_panel(ax, "title", "return", 8)
+    fig.tight_layout()  # as _save lays the panels out
+    fig.canvas.draw()
+    legend = ax.get_legend().get_window_extent()
+    axes = ax.get_window_extent()
+    width = fig.get_size_inches()[0] * 110
+    report._save(fig, tmp_path / "panel.png")
+    saved = matplotlib.image.imread(tmp_path / "panel.png").shape[1]
+    if lines > report.LEGEND_INSIDE:
+        assert legend.x0 > axes.x1
+        assert saved > width
+    else:
+        assert axes.x0 <= legend.x0 and legend.x1 <= axes.x1
