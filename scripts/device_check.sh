@@ -38,6 +38,7 @@ cuda_tests=(
   "tests/test_recipes.py::test_the_readmes_gpu_recipe_compiles_and_captures_and_runs"
   "tests/test_recipes.py::test_a_gpu_run_evaluates_its_policy_in_a_cpu_environment"
   "tests/test_rewards.py::test_statistics_on_the_gpu_take_batches_stored_on_the_cpu"
+  "tests/test_rewards.py::test_brc_statistics_on_the_gpu_take_batches_stored_on_the_cpu"
   "tests/test_recipe_throughput.py::test_the_gpu_line_times_every_mode_on_cuda"
 )
 # END CUDA TESTS
