@@ -9,11 +9,14 @@ Layers (each depends only on the ones above it):
 - :mod:`torchrl_ahl.modules`, :mod:`torchrl_ahl.objectives`: categorical critics and the
   TorchRL losses;
 - :mod:`torchrl_ahl.baselines`: TorchRL's MSE and C51 losses with the same diagnostics, for
-  comparisons.
+  comparisons;
+- :mod:`torchrl_ahl.rewards`: the other way to drop the range choice, a fixed support and the
+  rewards divided by a running scale (SimbaV2's, BRC's), as TorchRL transforms.
 
 The top level holds what a pipeline builds with: the supports, the critics, the losses and the
 keys of their diagnostics. The histogram math stays under :mod:`torchrl_ahl.functional`, the
-baselines under :mod:`torchrl_ahl.baselines`.
+baselines under :mod:`torchrl_ahl.baselines`, the reward scalings under
+:mod:`torchrl_ahl.rewards`.
 """
 
 from torchrl_ahl.modules import (
