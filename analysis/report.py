@@ -196,7 +196,8 @@ def _figure(n: int, height: float = 3.6):
 
 
 #: a panel with more labelled lines than this gets its legend beside it, in columns of at
-#: most this many: inside, a long legend covers the curves (Q3 of part two has 33 lines)
+#: most twice this many: inside, a long legend covers the curves (Q3 of part two has 33
+#: lines, whose colours repeat beyond matplotlib's 10: a known limit of these figures)
 LEGEND_INSIDE = 10
 
 

@@ -394,6 +394,7 @@ def _loop(
     # replay what it captured)
     switch = switches_diagnostics(cfg, agent)
     loss_td = None
+    held_back = False  # said that the reward scaling holds the updates back
     for batch in _batches(collector, exit_flag):
         if reward_scaling is not None:
             reward_scaling.observe(batch)
@@ -403,11 +404,15 @@ def _loop(
         recent_returns += episode_returns(batch)
         # a reward scaling not yet ready (BRC's before any trajectory has ended) has no scale
         # to learn with
-        learned = (
-            frames >= init_random_frames
-            and len(buffer) >= cfg.optim.batch_size
-            and (reward_scaling is None or reward_scaling.ready)
-        )
+        may_learn = frames >= init_random_frames and len(buffer) >= cfg.optim.batch_size
+        learned = may_learn and (reward_scaling is None or reward_scaling.ready)
+        if may_learn and not learned and not held_back:
+            held_back = True
+            print(
+                f"loss={cfg.loss.name}: no update until an episode has ended (its reward scaling "
+                f"has nothing to scale by yet; {frames} frames collected)",
+                flush=True,
+            )
         done = frames >= total
         log_now = _due(frames, last_log, b.log_every) or done
         if learned:

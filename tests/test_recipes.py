@@ -5,6 +5,7 @@ each algorithm's update step does what its paper and TorchRL's examples do."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -494,37 +495,72 @@ def test_reward_scaling_resumes_with_another_number_of_workers(loss, tmp_path):
     assert train(longer, "sac", sac.build)["frames"] == 300 > first["frames"]
 
 
-def test_brc_reads_sacs_temperature_and_target_entropy_through_the_recipe(tmp_path):
+def test_brc_reads_sacs_temperature_and_target_entropy_through_the_recipe(tmp_path, monkeypatch):
     """``loss=brc`` in the SAC recipe: ``learn`` hands the loss to the normalisation before
-    every update, so the checkpoint's statistics hold the loss's target entropy (Pendulum: one
-    action, -1) and the temperature alpha of the last update, one Adam step before the saved
-    log_alpha (Kingma & Ba 2015, section 2.1: a step is at most lr (1 - beta1) / sqrt(1 -
-    beta2) in magnitude, 3.16 lr at the default betas); G comes from Pendulum's
-    finished 200-step trajectories (rewards in [-16.3, 0], so 0 < G <= 16.3 / (1 - gamma))."""
+    every update, so each update's temperature is exactly the loss's ``exp(log_alpha)`` at that
+    moment and the target entropy the loss's (Pendulum: one action, -1); G comes from
+    Pendulum's finished 200-step trajectories (rewards in [-16.3, 0], so
+    0 < G <= 16.3 / (1 - gamma))."""
+    from torchrl_ahl.rewards import BRCReturnNormalization
+
+    seen = []
+    track = BRCReturnNormalization.track
+
+    def recorded(self, loss):
+        track(self, loss)
+        seen.append((loss.log_alpha.item(), self.temperature.item(), loss.target_entropy.item()))
+
+    monkeypatch.setattr(BRCReturnNormalization, "track", recorded)
     cfg = tiny("sac", tmp_path, "loss=brc", "collector.total_frames=400")
     train(cfg, "sac", sac.build)
     latest = (tmp_path / "checkpoints" / "latest").read_text().strip()
     state = torch.load(tmp_path / "checkpoints" / latest / "state.pt", weights_only=False)
-    stats, log_alpha = state["reward_scaling"], state["loss"]["log_alpha"]
-    assert stats["target_entropy"].item() == -1.0
-    step = cfg.optim.lr * (1 - 0.9) / (1 - 0.999) ** 0.5
-    assert 0 < abs(stats["temperature"].log().item() - log_alpha.item()) <= step * (1 + 1e-6)
+    assert len(seen) == state["updates"] > 0
+    assert len({log_alpha for log_alpha, _, _ in seen}) > 1  # alpha moved during the run
+    for log_alpha, temperature, target_entropy in seen:
+        # exp of the float32 parameter, to float32's rounding (2^-23)
+        assert temperature == pytest.approx(math.exp(log_alpha), rel=2**-23)
+        assert target_entropy == -1.0
+    stats = state["reward_scaling"]
     largest = max(stats["return_max"].item(), abs(stats["return_min"].item()))
     assert 0 < largest <= 16.3 / (1 - cfg.optim.gamma)
 
 
-def test_brc_makes_its_first_update_once_a_trajectory_has_ended(tmp_path):
+def test_brc_resumes_the_statistics_its_checkpoint_holds(tmp_path):
+    """A resumed ``loss=brc`` run goes on from the saved G: a checkpoint whose statistics are
+    set (by hand) to a G no Pendulum return reaches keeps it through the resumed run, and the
+    run is ready at once (learning from its first batch, before any new episode ends)."""
+    short = ["env.max_episode_steps=50"]
+    train(tiny("sac", tmp_path, "loss=brc", *short), "sac", sac.build)
+    latest = (tmp_path / "checkpoints" / "latest").read_text().strip()
+    path = tmp_path / "checkpoints" / latest / "state.pt"
+    state = torch.load(path, weights_only=False)
+    state["reward_scaling"]["return_max"].fill_(1e6)
+    torch.save(state, path)
+    frames, updates = state["frames"], state["updates"]
+    longer = tiny("sac", tmp_path, "loss=brc", "collector.total_frames=200", *short)
+    train(longer, "sac", sac.build)
+    latest = (tmp_path / "checkpoints" / "latest").read_text().strip()
+    resumed = torch.load(tmp_path / "checkpoints" / latest / "state.pt", weights_only=False)
+    assert resumed["reward_scaling"]["return_max"].item() == 1e6
+    # every batch after the resume learned: 5 updates per 25 frames
+    assert resumed["updates"] - updates == 5 * (200 - frames) // 25 > 0
+
+
+def test_brc_makes_its_first_update_once_a_trajectory_has_ended(tmp_path, capsys):
     """Pendulum's first trajectory ends at frame 200, in the 8th batch of 25 frames: batches 8
     to 12 learn (5 updates each, 25 in all), where HL-Gauss learns from the 2nd batch on (once
-    50 random frames are in: 11 batches, 55 updates)."""
-    updates = {}
+    50 random frames are in: 11 batches, 55 updates). The wait is said once, when it starts."""
+    updates, said = {}, {}
     for loss in ("brc", "hl_gauss"):
         run = tmp_path / loss
         train(tiny("sac", run, f"loss={loss}", "collector.total_frames=300"), "sac", sac.build)
+        said[loss] = capsys.readouterr().out.count("no update until an episode has ended")
         latest = (run / "checkpoints" / "latest").read_text().strip()
         updates[loss] = torch.load(run / "checkpoints" / latest / "state.pt",
                                    weights_only=False)["updates"]
     assert updates == {"brc": 25, "hl_gauss": 55}
+    assert said == {"brc": 1, "hl_gauss": 0}
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

@@ -270,18 +270,37 @@ def test_brc_adds_half_of_sacs_entropy_bonus_and_nothing_without_a_temperature()
 
 
 def test_brc_passes_rewards_unscaled_until_a_positive_scale_exists():
-    """No trajectory finished (the reference divides by infinity), every finished return 0
-    (it divides by 0), or a positive target entropy pulling the scale below 0: scale 1."""
+    """No trajectory finished (the reference divides by infinity) or every finished return 0
+    (it divides by 0): scale 1."""
     norm = BRCReturnNormalization(gamma=0.9, v_max=10.0)
     norm.observe(batch([5.0, 5.0], [False, False]))  # a trajectory in progress only
     assert norm.scale.item() == 1.0
     zeros = BRCReturnNormalization(gamma=0.9, v_max=10.0)
     zeros.observe(batch([0.0, 0.0], [False, True]))
     assert zeros.scale.item() == 1.0
-    positive = BRCReturnNormalization(gamma=0.5, v_max=10.0)
-    positive.observe(batch([1.0], [True]))
-    positive.track(_Temperature(1.0, 5.0))  # (1 - 5) / 10 < 0
-    assert positive.scale.item() == 1.0
+
+
+def test_brc_refuses_a_positive_target_entropy_naming_discrete_sac():
+    """A discrete SAC's target entropy is positive: (G - alpha * H / (2 (1 - gamma))) / v_max
+    would fall to 0 as alpha grows (at G = 1, H = 5, gamma 0.5: 0.1 at alpha 0.18) and blow the
+    rewards up, so the loss is refused before anything is set."""
+    norm = BRCReturnNormalization(gamma=0.5, v_max=10.0)
+    norm.observe(batch([1.0], [True]))
+    with pytest.raises(ValueError, match=r"target entropy <= 0 .* got 5 .* discrete SAC"):
+        norm.track(_Temperature(0.18, 5.0))
+    assert norm.temperature.item() == 0.0 and norm.scale.item() == pytest.approx(0.1)
+
+
+def test_brc_keeps_its_own_copy_of_a_trajectory_in_progress():
+    """A collector may hand out the same tensors batch after batch: overwriting the batch
+    after observe must not change the rewards of the trajectory in progress."""
+    norm = BRCReturnNormalization(gamma=0.5, v_max=1.0)
+    reward = torch.tensor([[4.0]], dtype=torch.float64)
+    data = TensorDict({"next": {"reward": reward, "done": torch.tensor([[False]])}}, [1])
+    norm.observe(data)
+    reward.fill_(1000.0)
+    norm.observe(batch([2.0], [True]))  # v = 2, 4 + 1 = 5
+    assert norm.scale.item() == 5.0
 
 
 def test_brc_leaves_nonfinite_returns_out():

@@ -287,8 +287,9 @@ class BRCReturnNormalization(RunningRewardScaling):
     - the scale is :attr:`ready` once a trajectory has ended, and the recipes make no update
       before (the reference trains after a fixed warm-up, then divides by infinity if no
       trajectory has ended yet); while it is not a positive finite number (every finished
-      return 0, or a positive ``target_entropy``) rewards pass unscaled (scale 1), where the
-      reference divides by 0;
+      return 0) rewards pass unscaled (scale 1), where the reference divides by 0;
+    - :meth:`track` refuses a positive target entropy (discrete SAC), whose bonus term would
+      shrink the scale towards 0;
     - a step both terminated and truncated counts as terminated, with nothing to bootstrap
       (the reference bootstraps whenever truncated); without a ``("next", "truncated")``
       entry every end is a termination;
@@ -350,10 +351,24 @@ class BRCReturnNormalization(RunningRewardScaling):
         """Take ``alpha`` and ``target_entropy`` from a SAC loss (TorchRL's ``SACLoss`` and its
         subclasses: ``exp(log_alpha)`` within its ``min_alpha``/``max_alpha``, as the loss's
         own ``_alpha`` reads it); a loss without ``log_alpha`` (DQN, TD3) changes neither
-        (both 0 unless set before)."""
+        (both 0 unless set before).
+
+        Raises:
+            ValueError: for a positive target entropy (a discrete SAC's, ``DiscreteSACLoss``):
+                the bonus term, meant to widen the scale by the entropy bonus of a continuous
+                policy, would shrink it towards 0 as alpha grows and blow the rewards up.
+        """
         log_alpha = getattr(loss, "log_alpha", None)
         if log_alpha is None:
             return
+        target_entropy = torch.as_tensor(loss.target_entropy)
+        if bool(target_entropy > 0):
+            raise ValueError(
+                f"BRCReturnNormalization needs a target entropy <= 0 (a continuous SAC's, "
+                f"-action_dim), got {target_entropy.item():g} from {type(loss).__name__}: "
+                "BRC's entropy term is defined for continuous actions; a discrete SAC is not "
+                "supported"
+            )
         with torch.no_grad():
             low = getattr(loss, "min_log_alpha", None)
             high = getattr(loss, "max_log_alpha", None)
@@ -361,7 +376,7 @@ class BRCReturnNormalization(RunningRewardScaling):
             if low is not None or high is not None:
                 log_alpha = log_alpha.clamp(low, high)
             self.temperature.copy_(log_alpha.exp())
-            self.target_entropy.copy_(torch.as_tensor(loss.target_entropy))
+            self.target_entropy.copy_(target_entropy)
 
     def _observe(
         self, reward: Tensor, done: Tensor, terminated: Tensor | None, truncated: Tensor | None
@@ -380,8 +395,8 @@ class BRCReturnNormalization(RunningRewardScaling):
                 for value in self._returns(torch.cat(pieces), bool(bootstrap[env, t])):
                     low, high = min(low, value), max(high, value)
                 start = t + 1
-            if start < reward.shape[-1]:
-                self._pending[env].append(reward[env, start:])
+            if start < reward.shape[-1]:  # a copy: the batch may be a collector's, reused
+                self._pending[env].append(reward[env, start:].clone())
         if high >= low:  # one copy to the statistics' device per batch
             self.return_min.clamp_(max=low)
             self.return_max.clamp_(min=high)
