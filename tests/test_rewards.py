@@ -413,3 +413,14 @@ def test_brc_statistics_on_the_gpu_take_batches_stored_on_the_cpu():
     assert gpu.scale.item() == pytest.approx(cpu.scale.item()) == pytest.approx(0.86)
     out = gpu(data.to("cuda"))
     torch.testing.assert_close(out["next", "reward"].cpu(), cpu(data)["next", "reward"])
+
+
+def test_numpy_scalars_are_taken_as_the_numbers_they_are():
+    """np.float32 is no Python float and np.int64 no int: both were refused, gamma with
+    "must be a real number, got float32"."""
+    for cls in (SimbaV2RewardScaling, BRCReturnNormalization):
+        scaling = cls(gamma=np.float32(0.5), v_max=np.float32(2.0), num_envs=np.int64(2))
+        assert (scaling.gamma, scaling.v_max, scaling.num_envs) == (0.5, 2.0, 2)
+        assert type(scaling.num_envs) is int and type(scaling.gamma) is float
+    with pytest.raises(TypeError, match="gamma must be a real number, got bool"):
+        SimbaV2RewardScaling(gamma=True)

@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.envs import Transform
 
-from torchrl_ahl.supports import _check_positive, _check_unit_interval
+from torchrl_ahl.supports import _check_integer, _check_positive, _check_unit_interval
 
 __all__ = ["BRCReturnNormalization", "RunningRewardScaling", "SimbaV2RewardScaling"]
 
@@ -66,8 +66,7 @@ class RunningRewardScaling(Transform):
             )
         self.gamma = _check_unit_interval("gamma", gamma, low_open=False, high_open=True)
         self.v_max = _check_positive("v_max", v_max)
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        num_envs = _check_integer("num_envs", num_envs, 1)
         keys = [("next", "reward")] if in_keys is None else list(in_keys)
         super().__init__(in_keys=keys, out_keys=keys)
         self.num_envs = num_envs

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 from statistics import NormalDist
 from typing import Literal
 
@@ -97,7 +98,8 @@ def _on_host(x: Tensor) -> bool:
 
 
 def _check_finite(name: str, value: float) -> float:
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
+    # numbers.Real: NumPy's scalars too (np.float32 is no Python float); never a bool
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
         raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
     if not math.isfinite(value):
         raise ValueError(f"{name} must be finite, got {value}")
@@ -133,9 +135,10 @@ def _check_unit_interval(
 
 
 def _check_integer(name: str, value: int, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+    """``value`` as an int (NumPy's integer scalars too, never a bool), at least ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return value
+    return int(value)
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
