@@ -196,8 +196,8 @@ def _figure(n: int, height: float = 3.6):
 
 
 #: a panel with more labelled lines than this gets its legend beside it, in columns of at
-#: most twice this many: inside, a long legend covers the curves (Q3 of part two has 33
-#: lines, whose colours repeat beyond matplotlib's 10: a known limit of these figures)
+#: most twice this many: inside, a long legend covers the curves (Q3 of part two had 33
+#: lines in one panel)
 LEGEND_INSIDE = 10
 
 
@@ -208,19 +208,17 @@ def _finish_panel(ax, title: str, ylabel: str, legend_size: float) -> None:
     ax.grid(alpha=0.3)
     labelled = len(ax.get_legend_handles_labels()[1])
     if labelled > LEGEND_INSIDE:
-        legend = ax.legend(fontsize=legend_size, loc="upper left", bbox_to_anchor=(1.02, 1.0),
-                           ncol=-(-labelled // (2 * LEGEND_INSIDE)))
-        legend.set_in_layout(False)  # tight_layout spaces the panels; the save makes room
+        # beside the panel, in the layout: tight_layout narrows the panel to make room, so a
+        # legend never covers the next panel of the row
+        ax.legend(fontsize=legend_size, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                  ncol=-(-labelled // (2 * LEGEND_INSIDE)))
     else:
         ax.legend(fontsize=legend_size)
 
 
 def _save(fig, path: Path) -> None:
     fig.tight_layout()
-    # a legend beside its panel lies outside the figure's box: "tight" grows the saved image
-    # to hold it
-    legends = [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None]
-    fig.savefig(path, dpi=110, bbox_inches="tight", bbox_extra_artists=legends)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
@@ -237,6 +235,8 @@ def plot_metric(tasks, name: str, ylabel: str, path: Path, rng, *, log: bool = F
         return False
     fig, axes = _figure(len(panels))
     for ax, ((algo, env), methods) in zip(axes, panels, strict=False):
+        if len(methods) > 10:  # matplotlib's default cycle has 10 colours; tab20 has 20
+            ax.set_prop_cycle(color=plt.get_cmap("tab20").colors)
         for loss, runs in methods.items():
             c = curves(runs, name)
             if c is None:
@@ -299,6 +299,23 @@ def final_table(tasks, rng, row_seed: int | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def plot_runs(tasks, out: Path, rng) -> list[Path]:
+    """The report's figures of ``tasks`` (``_tasks``' grouping) into ``out``: returns, the
+    support interval and the projection error, each written where some run logged it."""
+    figures = [
+        ("returns.png", "eval/return", "evaluation return", {}),
+        ("interval.png", "train/v_max", "v_max (solid), v_min (dashed)",
+         {"lower": "train/v_min", "title": ": support interval"}),
+        ("projection_error.png", "train/projection_error", "mean |projection error|",
+         {"log": True}),
+    ]
+    return [
+        out / name
+        for name, metric, ylabel, options in figures
+        if plot_metric(tasks, metric, ylabel, out / name, rng, **options)
+    ]
+
+
 def make_report(
     roots: list[Path],
     out: Path,
@@ -318,21 +335,7 @@ def make_report(
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     tasks = _tasks(groups)
-    written = []
-    if plot_metric(tasks, "eval/return", "evaluation return", out / "returns.png", rng):
-        written.append(out / "returns.png")
-    if plot_metric(tasks, "train/v_max", "v_max (solid), v_min (dashed)", out / "interval.png",
-                   rng, lower="train/v_min", title=": support interval"):
-        written.append(out / "interval.png")
-    if plot_metric(
-        tasks,
-        "train/projection_error",
-        "mean |projection error|",
-        out / "projection_error.png",
-        rng,
-        log=True,
-    ):
-        written.append(out / "projection_error.png")
+    written = plot_runs(tasks, out, rng)
     table = final_table(tasks, rng, seed if stable_rows else None)
     if unfinished:
         table += (

@@ -37,11 +37,13 @@ from analysis.report import (  # noqa: E402
     _finish_panel,
     _info,
     _save,
+    _tasks,
     complete,
     curves,
     find_runs,
     make_report,
     on_common_frames,
+    plot_runs,
 )
 from analysis.study_report import (  # noqa: E402
     _fmt,
@@ -364,6 +366,10 @@ def question(
     for (algo, env, label), runs in groups.items():
         method, scale = _split_tag(label)
         by_env.setdefault(env, {})[(algo, f"{env} x{scale[1:]}", method)] = runs
+    # the figures with one panel per reward scale (a dozen methods each, not every cell of the
+    # environment in one panel); the table above keeps one row per cell
+    by_scale = {key: runs for env_groups in by_env.values() for key, runs in env_groups.items()}
+    plot_runs(_tasks(by_scale), out, np.random.default_rng(0))
     parts = []
     for env, env_groups in sorted(by_env.items()):
         title = f"{QUESTIONS[name]}, {env}"

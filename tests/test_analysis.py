@@ -499,25 +499,21 @@ def test_the_aggregate_says_how_each_task_was_normalised():
 
 
 @pytest.mark.parametrize("lines", [report.LEGEND_INSIDE, report.LEGEND_INSIDE + 1])
-def test_a_long_legend_goes_beside_its_panel_and_into_the_saved_image(lines, tmp_path):
-    """Up to LEGEND_INSIDE labelled lines the legend stays inside the panel; beyond, it lies to
-    the right of the axes (Q3's 33 lines covered the curves, and tight_layout squeezed the
-    panel to a strip), and the saved image widens to hold it."""
-    import matplotlib.image
-
-    fig, (ax,) = report._figure(1)
-    for i in range(lines):
-        ax.plot([0, 1], [i, i], label=f"method {i}")
-    report._finish_panel(ax, "title", "return", 8)
+def test_a_long_legend_goes_beside_its_panel_clear_of_the_next(lines):
+    """Up to LEGEND_INSIDE labelled lines the legend stays inside its panel; beyond, it lies to
+    the right of the axes (Q3's 33 lines inside covered the curves, and tight_layout squeezed
+    the panel to a strip), inside the figure and left of the next panel of the row."""
+    fig, axes = report._figure(2)
+    for ax in axes:
+        for i in range(lines):
+            ax.plot([0, 1], [i, i], label=f"method {i}")
+        report._finish_panel(ax, "title", "return", 8)
     fig.tight_layout()  # as _save lays the panels out
     fig.canvas.draw()
-    legend = ax.get_legend().get_window_extent()
-    axes = ax.get_window_extent()
-    width = fig.get_size_inches()[0] * 110
-    report._save(fig, tmp_path / "panel.png")
-    saved = matplotlib.image.imread(tmp_path / "panel.png").shape[1]
+    legend = axes[0].get_legend().get_window_extent()
+    first, second = (ax.get_window_extent() for ax in axes)
     if lines > report.LEGEND_INSIDE:
-        assert legend.x0 > axes.x1
-        assert saved > width
+        assert first.x1 < legend.x0 and legend.x1 < second.x0
+        assert axes[1].get_legend().get_window_extent().x1 <= fig.bbox.x1
     else:
-        assert axes.x0 <= legend.x0 and legend.x1 <= axes.x1
+        assert first.x0 <= legend.x0 and legend.x1 <= first.x1
