@@ -346,12 +346,20 @@ def test_brc_leaves_the_observed_batch_as_collected():
 
 
 def test_brc_is_ready_once_a_trajectory_has_ended():
+    """And a state_dict carries it both ways: loaded into a fresh transform and, loading an
+    earlier state, back to not ready."""
     norm = BRCReturnNormalization(gamma=0.5)
     assert not norm.ready
+    before = {k: v.clone() for k, v in norm.state_dict().items()}
     norm.observe(batch([1.0, 2.0], [False, False]))
     assert not norm.ready
     norm.observe(batch([0.0], [True]))
     assert norm.ready and SimbaV2RewardScaling(gamma=0.5).ready
+    fresh = BRCReturnNormalization(gamma=0.5)
+    fresh.load_state_dict(norm.state_dict())
+    assert fresh.ready
+    norm.load_state_dict(before)
+    assert not norm.ready
 
 
 def test_brc_reads_the_temperature_within_sacs_bounds():

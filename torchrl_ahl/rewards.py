@@ -331,6 +331,7 @@ class BRCReturnNormalization(RunningRewardScaling):
         self.register_buffer("target_entropy", torch.zeros((), dtype=torch.float64))
         # each environment's rewards since its trajectory began (CPU, float64)
         self._pending: list[list[Tensor]] = [[] for _ in range(num_envs)]
+        self._ended = False  # whether G exists: ready without reading the buffers (a GPU sync)
 
     @property
     def scale(self) -> Tensor:
@@ -344,7 +345,11 @@ class BRCReturnNormalization(RunningRewardScaling):
     @property
     def ready(self) -> bool:
         """Whether a trajectory has ended (``G`` exists)."""
-        return bool(self.return_max.item() >= self.return_min.item())
+        return self._ended
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self._ended = bool(self.return_max >= self.return_min)  # one read, at load
 
     def track(self, loss: torch.nn.Module) -> None:
         """Take ``alpha`` and ``target_entropy`` from a SAC loss (TorchRL's ``SACLoss`` and its
@@ -399,6 +404,7 @@ class BRCReturnNormalization(RunningRewardScaling):
         if high >= low:  # one copy to the statistics' device per batch
             self.return_min.clamp_(max=low)
             self.return_max.clamp_(min=high)
+            self._ended = True
 
     def _returns(self, rewards: Tensor, truncated: bool) -> list[float]:
         """The finite discounted returns from every step of one finished trajectory."""
