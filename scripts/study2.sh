@@ -10,7 +10,7 @@
 #     tuned oracle is the grid's best cell per task).
 # q1_methods: the same budget for the two-sided support placed on the first batch's targets
 #     (initial=first_batch, tag _first), the grid's [-1000, 1000], DySEL and AHL-Gaussian from
-#     [-1, 1], SimbaV2 reward scaling.
+#     [-1, 1], SimbaV2 reward scaling, BRC's return normalisation.
 # q1_starts: AHL-Gaussian and DySEL from [-10, 10] and [-1000, 1000]; target-scaled and
 #     running statistics.
 # q3: reward scale, training rewards x0.01, x1, x100 (env.reward_scale), no retuning: DQN on
@@ -77,6 +77,7 @@ q1_methods() {  # the two-sided support placed on the first batch (no start at a
   # supports at their default start
   q1_run loss=two_sided loss.support.initial=first_batch tag=_first
   start hl_gauss 1000; start dysel 1; start ahl_gauss 1; q1_run loss=simba_v2
+  q1_run loss=brc  # BRC's return normalisation, added on 2026-12-24
 }
 
 q1_starts() {  # the paper's support and DySEL from the wide starts; the heuristics
