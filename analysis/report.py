@@ -235,7 +235,7 @@ def plot_metric(tasks, name: str, ylabel: str, path: Path, rng, *, log: bool = F
         return False
     fig, axes = _figure(len(panels))
     for ax, ((algo, env), methods) in zip(axes, panels, strict=False):
-        if len(methods) > 10:  # matplotlib's default cycle has 10 colours; tab20 has 20
+        if len(methods) > len(plt.rcParams["axes.prop_cycle"]):  # 10 colours; tab20 has 20
             ax.set_prop_cycle(color=plt.get_cmap("tab20").colors)
         for loss, runs in methods.items():
             c = curves(runs, name)
@@ -322,10 +322,12 @@ def make_report(
     seed: int = 0,
     groups: dict[tuple[str, str, str], list[Path]] | None = None,
     stable_rows: bool = False,
+    plots: bool = True,
 ) -> list[Path]:
     """Write the plots and the table for the runs under ``roots`` (or the runs of ``groups``,
     as :func:`find_runs` returns them) into ``out``; with ``stable_rows`` each row of the table
-    draws its interval from its own generator (see :func:`final_table`)."""
+    draws its interval from its own generator (see :func:`final_table`); ``plots=False``
+    writes the table only (a caller that plots another grouping, :func:`plot_runs`)."""
     groups = find_runs(roots) if groups is None else groups
     if not groups:
         raise SystemExit(f"no runs (directories with run.json) under {', '.join(map(str, roots))}")
@@ -335,7 +337,7 @@ def make_report(
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     tasks = _tasks(groups)
-    written = plot_runs(tasks, out, rng)
+    written = plot_runs(tasks, out, rng) if plots else []
     table = final_table(tasks, rng, seed if stable_rows else None)
     if unfinished:
         table += (

@@ -352,7 +352,9 @@ def question(
 ) -> None:
     """Figures and tables of one question (its complete runs in ``groups``)."""
     out = figures / name
-    make_report([], out, groups=groups, stable_rows=True)
+    # Q3 plots its cells one panel per reward scale, below (each table row draws its interval
+    # from its own generator, so the table does not depend on what was plotted)
+    make_report([], out, groups=groups, stable_rows=True, plots=name != "q3")
     named[f"{name}_tasks"] = (out / "results.md").read_text()
     if name != "q3":
         table, scores, tasks = _aggregate(groups, QUESTIONS[name], out / "profiles.png", reps)

@@ -8,6 +8,8 @@ start, and resumption."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -432,3 +434,21 @@ def test_numpy_scalars_are_taken_as_the_numbers_they_are():
         assert type(scaling.num_envs) is int and type(scaling.gamma) is float
     with pytest.raises(TypeError, match="gamma must be a real number, got bool"):
         SimbaV2RewardScaling(gamma=True)
+
+
+def test_brc_reads_the_target_entropy_once_per_tensor_and_alpha_every_time():
+    """track runs before every update: alpha is read each time, the loss's target entropy
+    (a constant buffer) only when the loss hands another tensor for it, so that the refusal's
+    check is no per-update host sync."""
+    loss = _Temperature(0.2, -3.0)
+    norm = BRCReturnNormalization(gamma=0.5)
+    norm.track(loss)
+    with torch.no_grad():
+        loss.log_alpha.fill_(math.log(0.4))
+        loss.target_entropy.fill_(-1.0)  # the same tensor, changed in place: not read again
+    norm.track(loss)
+    assert norm.temperature.item() == pytest.approx(0.4)
+    assert norm.target_entropy.item() == -3.0
+    loss.target_entropy = torch.tensor(-2.0)  # another tensor: read (and checked)
+    norm.track(loss)
+    assert norm.target_entropy.item() == -2.0

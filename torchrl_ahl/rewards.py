@@ -332,6 +332,7 @@ class BRCReturnNormalization(RunningRewardScaling):
         # each environment's rewards since its trajectory began (CPU, float64)
         self._pending: list[list[Tensor]] = [[] for _ in range(num_envs)]
         self._ended = False  # whether G exists: ready without reading the buffers (a GPU sync)
+        self._entropy_of = None  # the loss's target entropy last read (and checked) by track
 
     @property
     def scale(self) -> Tensor:
@@ -355,7 +356,9 @@ class BRCReturnNormalization(RunningRewardScaling):
         """Take ``alpha`` and ``target_entropy`` from a SAC loss (TorchRL's ``SACLoss`` and its
         subclasses: ``exp(log_alpha)`` within its ``min_alpha``/``max_alpha``, as the loss's
         own ``_alpha`` reads it); a loss without ``log_alpha`` (DQN, TD3) changes neither
-        (both 0 unless set before).
+        (both 0 unless set before). The target entropy, a constant of the loss, is read and
+        checked once per tensor the loss returns for it (TorchRL's: one buffer), so the
+        per-update call makes no host sync; ``alpha`` is read at every call.
 
         Raises:
             ValueError: for a positive target entropy (a discrete SAC's, ``DiscreteSACLoss``):
@@ -365,14 +368,19 @@ class BRCReturnNormalization(RunningRewardScaling):
         log_alpha = getattr(loss, "log_alpha", None)
         if log_alpha is None:
             return
-        target_entropy = torch.as_tensor(loss.target_entropy)
-        if bool(target_entropy > 0):
-            raise ValueError(
-                f"BRCReturnNormalization needs a target entropy <= 0 (a continuous SAC's, "
-                f"-action_dim), got {target_entropy.item():g} from {type(loss).__name__}: "
-                "BRC's entropy term is defined for continuous actions; a discrete SAC is not "
-                "supported"
-            )
+        source = loss.target_entropy
+        if source is not self._entropy_of:
+            target_entropy = torch.as_tensor(source)
+            if bool(target_entropy > 0):
+                raise ValueError(
+                    f"BRCReturnNormalization needs a target entropy <= 0 (a continuous SAC's, "
+                    f"-action_dim), got {target_entropy.item():g} from {type(loss).__name__}: "
+                    "BRC's entropy term is defined for continuous actions; a discrete SAC is "
+                    "not supported"
+                )
+            with torch.no_grad():
+                self.target_entropy.copy_(target_entropy)
+            self._entropy_of = source
         with torch.no_grad():
             low = getattr(loss, "min_log_alpha", None)
             high = getattr(loss, "max_log_alpha", None)
@@ -380,7 +388,6 @@ class BRCReturnNormalization(RunningRewardScaling):
             if low is not None or high is not None:
                 log_alpha = log_alpha.clamp(low, high)
             self.temperature.copy_(log_alpha.exp())
-            self.target_entropy.copy_(target_entropy)
 
     def _observe(
         self, reward: Tensor, done: Tensor, terminated: Tensor | None, truncated: Tensor | None
